@@ -1,0 +1,31 @@
+"""Process-level JAX settings that must be applied before `jax` is first imported.
+
+* `--xla_cpu_use_fusion_emitters=false`: without it XLA:CPU makes MJX kinematics cost grow
+  exponentially with kinematic-chain depth (see docs/performance.md). Harmless on GPU.
+* A persistent compilation cache (``$DEM_JAX_CACHE`` or ``~/.cache/dem_jax/xla``) so repeated
+  test runs and CLIs do not recompile.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def configure() -> None:
+    """Set XLA_FLAGS / compilation-cache env vars (idempotent).
+
+    Must run before jax initialises its backends; if jax was already imported the flag may not
+    take effect and a warning is printed.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "--xla_cpu_use_fusion_emitters" not in flags:
+        if "jax" in sys.modules and not os.environ.get("DEM_JAX_QUIET"):
+            print("dem_jax: jax was imported before dem_jax/envs; set XLA_FLAGS="
+                  f"{_FLAG} yourself for fast MJX on CPU.", file=sys.stderr)
+        os.environ["XLA_FLAGS"] = (flags + " " + _FLAG).strip()
+    cache = os.environ.get("DEM_JAX_CACHE", os.path.expanduser("~/.cache/dem_jax/xla"))
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
