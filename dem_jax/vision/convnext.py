@@ -1,0 +1,198 @@
+"""DINOv3 ConvNeXt (transformers ``DINOv3ConvNextModel``) in flax.linen, NHWC.
+
+Input: float images ``[B, H, W, 3]`` in [0, 1]; ImageNet normalisation happens inside.
+Output: the token grid of one stage, ``[B, (H/s)*(W/s), C_s]`` with token = y*W_s + x, un-normalised
+(default: the third stage, stride 16, 512-d for base: ``[B, 256, 512]`` at 256 px), or
+``out_stage="final"``: the final-LayerNorm patch tokens of stage 4 (stride 32).
+
+Parameters mirror the hub layout (see :func:`convnext_rules`); all sizes keep stage 4 and the final
+LayerNorm so that checkpoints load and save strictly.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from dem_jax.checkpoints.hf import Rule, conv_rules, dense_rules, norm_rules
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvNeXtConfig:
+    """Architecture of a DINOv3 ConvNeXt (fields named as in ``DINOv3ConvNextConfig``)."""
+
+    depths: tuple[int, ...] = (3, 3, 9, 3)
+    hidden_sizes: tuple[int, ...] = (96, 192, 384, 768)
+    layer_norm_eps: float = 1e-6
+    layer_scale_init_value: float = 1e-6
+    num_channels: int = 3
+
+    def __post_init__(self):
+        if len(self.depths) != len(self.hidden_sizes) or not self.depths:
+            raise ValueError(f"depths {self.depths} and hidden_sizes {self.hidden_sizes} must have "
+                             "the same non-zero length")
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.depths)
+
+    def hub_config(self) -> dict[str, Any]:
+        """The transformers ``config.json`` dict of this architecture."""
+        return {"model_type": "dinov3_convnext", "architectures": ["DINOv3ConvNextModel"],
+                "depths": list(self.depths), "hidden_sizes": list(self.hidden_sizes),
+                "layer_norm_eps": self.layer_norm_eps, "hidden_act": "gelu",
+                "layer_scale_init_value": self.layer_scale_init_value,
+                "num_channels": self.num_channels, "drop_path_rate": 0.0}
+
+    @classmethod
+    def from_hub_config(cls, cfg: dict[str, Any]) -> "ConvNeXtConfig":
+        if cfg.get("model_type", "dinov3_convnext") != "dinov3_convnext":
+            raise ValueError(f"config model_type {cfg.get('model_type')!r} is not dinov3_convnext")
+        if cfg.get("hidden_act", "gelu") != "gelu":
+            raise ValueError(f"unsupported hidden_act {cfg['hidden_act']!r} (only exact 'gelu')")
+        return cls(depths=tuple(cfg["depths"]), hidden_sizes=tuple(cfg["hidden_sizes"]),
+                   layer_norm_eps=cfg.get("layer_norm_eps", 1e-6),
+                   layer_scale_init_value=cfg.get("layer_scale_init_value", 1e-6),
+                   num_channels=cfg.get("num_channels", 3))
+
+
+_SIZES = {
+    "tiny": ((3, 3, 9, 3), (96, 192, 384, 768)),
+    "small": ((3, 3, 27, 3), (96, 192, 384, 768)),
+    "base": ((3, 3, 27, 3), (128, 256, 512, 1024)),
+    "large": ((3, 3, 27, 3), (192, 384, 768, 1536)),
+    "test": ((1, 1, 2, 1), (16, 32, 64, 128)),
+}
+
+
+def convnext_config(size: str) -> ConvNeXtConfig:
+    """``"tiny" | "small" | "base" | "large"`` (DINOv3 releases) or ``"test"`` (tiny random)."""
+    if size not in _SIZES:
+        raise ValueError(f"unknown ConvNeXt size {size!r}; choose from {sorted(_SIZES)}")
+    d, h = _SIZES[size]
+    return ConvNeXtConfig(depths=d, hidden_sizes=h)
+
+
+def stage_stride(stage: int) -> int:
+    """Pixel stride of 1-based stage ``stage`` (4, 8, 16, 32)."""
+    return 4 * 2 ** (stage - 1)
+
+
+def _ln(eps, dtype, name):
+    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=dtype, name=name)
+
+
+class ConvNeXtBlock(nn.Module):
+    """dwconv7x7 -> LN -> Linear(C,4C) -> GELU(erf) -> Linear(4C,C) -> x gamma -> + residual. NHWC."""
+
+    dim: int
+    eps: float
+    gamma_init: float
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        h = nn.Conv(self.dim, (7, 7), padding=((3, 3), (3, 3)), feature_group_count=self.dim,
+                    dtype=self.dtype, name="depthwise_conv")(x)
+        h = _ln(self.eps, self.dtype, "layer_norm")(h)
+        h = nn.Dense(4 * self.dim, dtype=self.dtype, name="pointwise_conv1")(h)
+        h = nn.gelu(h, approximate=False)
+        h = nn.Dense(self.dim, dtype=self.dtype, name="pointwise_conv2")(h)
+        gamma = self.param("gamma", nn.initializers.constant(self.gamma_init), (self.dim,))
+        return x + h * gamma.astype(h.dtype)
+
+
+class ConvNeXtStage(nn.Module):
+    """Downsampling (stem: conv4x4/4 + LN; later: LN + conv2x2/2) then ``depth`` blocks. NHWC."""
+
+    index: int
+    config: ConvNeXtConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        c = self.config
+        dim, eps = c.hidden_sizes[self.index], c.layer_norm_eps
+        if self.index == 0:
+            x = nn.Conv(dim, (4, 4), strides=(4, 4), padding="VALID", dtype=self.dtype,
+                        name="downsample_conv")(x)
+            x = _ln(eps, self.dtype, "downsample_norm")(x)
+        else:
+            x = _ln(eps, self.dtype, "downsample_norm")(x)
+            x = nn.Conv(dim, (2, 2), strides=(2, 2), padding="VALID", dtype=self.dtype,
+                        name="downsample_conv")(x)
+        for j in range(c.depths[self.index]):
+            x = ConvNeXtBlock(dim, eps, c.layer_scale_init_value, self.dtype, name=f"layers_{j}")(x)
+        return x
+
+
+class ConvNeXt(nn.Module):
+    """DINOv3 ConvNeXt.
+
+    Attributes:
+      config: the architecture. out_stage: 1-based stage whose (un-normalised) map is returned as
+        tokens, or ``"final"``. return_all: return a dict with every stage map ``stages`` (list of
+        ``[B, H_s, W_s, C_s]``) and ``last_hidden_state`` ``[B, 1 + N_4, C_4]`` (pooled token first,
+        final LN applied), as transformers does. dtype: compute dtype (params stay float32).
+    ``__call__(x [B, H, W, 3] float in [0, 1]) -> tokens float32 [B, N, C]``.
+    """
+
+    config: ConvNeXtConfig
+    out_stage: int | str = 3
+    return_all: bool = False
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        c = self.config
+        if x.ndim != 4 or x.shape[-1] != c.num_channels:
+            raise ValueError(f"ConvNeXt expects [B, H, W, {c.num_channels}] images, got {x.shape}")
+        final = self.out_stage == "final"
+        if not final and self.out_stage not in range(1, c.num_stages + 1):
+            raise ValueError(f"out_stage must be 1..{c.num_stages} or 'final', got {self.out_stage!r}")
+        mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+        std = jnp.asarray(IMAGENET_STD, jnp.float32)
+        h = ((x.astype(jnp.float32) - mean) / std).astype(self.dtype)
+        # All stages and the final norm are built at init so every checkpoint tensor exists.
+        run_all = final or self.return_all or self.is_initializing()
+        last = c.num_stages if run_all else self.out_stage
+        maps = []
+        for k in range(last):
+            h = ConvNeXtStage(k, c, self.dtype, name=f"stages_{k}")(h)
+            maps.append(h)
+        norm = None
+        if run_all:
+            b, hh, ww, ch = h.shape
+            tokens = jnp.concatenate([h.mean(axis=(1, 2))[:, None], h.reshape(b, hh * ww, ch)], 1)
+            norm = _ln(c.layer_norm_eps, self.dtype, "layer_norm")(tokens).astype(jnp.float32)
+        if self.return_all:
+            return {"stages": [m.astype(jnp.float32) for m in maps], "last_hidden_state": norm}
+        if final:
+            return norm[:, 1:]
+        m = maps[self.out_stage - 1]
+        b, hh, ww, ch = m.shape
+        return m.reshape(b, hh * ww, ch).astype(jnp.float32)
+
+
+def convnext_rules(config: ConvNeXtConfig) -> list[Rule]:
+    """Hub key <-> flax path rules (hub names of ``DINOv3ConvNextModel.save_pretrained``)."""
+    rules: list[Rule] = []
+    for k, depth in enumerate(config.depths):
+        s, p = f"stages.{k}", (f"stages_{k}",)
+        conv_i, norm_i = (0, 1) if k == 0 else (1, 0)
+        rules += conv_rules(f"{s}.downsample_layers.{conv_i}", p + ("downsample_conv",))
+        rules += norm_rules(f"{s}.downsample_layers.{norm_i}", p + ("downsample_norm",))
+        for j in range(depth):
+            hub, q = f"{s}.layers.{j}", p + (f"layers_{j}",)
+            rules += conv_rules(f"{hub}.depthwise_conv", q + ("depthwise_conv",))
+            rules += norm_rules(f"{hub}.layer_norm", q + ("layer_norm",))
+            rules += dense_rules(f"{hub}.pointwise_conv1", q + ("pointwise_conv1",))
+            rules += dense_rules(f"{hub}.pointwise_conv2", q + ("pointwise_conv2",))
+            rules.append((f"{hub}.gamma", q + ("gamma",), "id"))
+    rules += norm_rules("layer_norm", ("layer_norm",))
+    return rules
