@@ -1,7 +1,8 @@
 """Process-level JAX settings that must be applied before `jax` is first imported.
 
 * `--xla_cpu_use_fusion_emitters=false`: without it XLA:CPU makes MJX kinematics cost grow
-  exponentially with kinematic-chain depth (see docs/performance.md). Harmless on GPU.
+  exponentially with kinematic-chain depth (see docs/performance.md). Set only when no GPU/TPU
+  plugin is installed (or JAX_PLATFORMS=cpu): the CUDA plugin's XLA aborts on unknown CPU flags.
 * A persistent compilation cache (``$DEM_JAX_CACHE`` or ``~/.cache/dem_jax/xla``) so repeated
   test runs and CLIs do not recompile.
 """
@@ -13,6 +14,16 @@ import sys
 _FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
+def _accelerator_plugin_installed() -> bool:
+    """True if a GPU/TPU jax plugin is installed (its XLA rejects CPU-only flags at start-up)."""
+    import importlib.metadata as md
+    for dist in md.distributions():
+        name = (dist.metadata["Name"] or "").lower().replace("_", "-")
+        if name.startswith(("jax-cuda", "jax-rocm", "libtpu")):
+            return True
+    return False
+
+
 def configure() -> None:
     """Set XLA_FLAGS / compilation-cache env vars (idempotent).
 
@@ -20,7 +31,8 @@ def configure() -> None:
     take effect and a warning is printed.
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if "--xla_cpu_use_fusion_emitters" not in flags:
+    cpu_only = os.environ.get("JAX_PLATFORMS", "").lower() == "cpu" or not _accelerator_plugin_installed()
+    if cpu_only and "--xla_cpu_use_fusion_emitters" not in flags:
         if "jax" in sys.modules and not os.environ.get("DEM_JAX_QUIET"):
             print("dem_jax: jax was imported before dem_jax/envs; set XLA_FLAGS="
                   f"{_FLAG} yourself for fast MJX on CPU.", file=sys.stderr)
