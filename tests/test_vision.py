@@ -79,6 +79,23 @@ def test_convnext_small_parity(tmp_path):
     assert max(errs) <= TOL, errs
 
 
+def test_depthwise_taps_equals_grouped_conv():
+    """The fused 49-tap depthwise conv has the same params and outputs as the grouped conv."""
+    conv = build_vision("convnext_test", 32)
+    taps = build_vision("convnext_test", 32, depthwise="taps")
+    params = conv.init(jax.random.PRNGKey(1))
+    assert jax.tree.structure(params) == jax.tree.structure(taps.init(jax.random.PRNGKey(1)))
+    rng = np.random.default_rng(5)
+    params = jax.tree.map(lambda p: np.asarray(p) + 0.5 * rng.normal(size=p.shape).astype(np.float32), params)
+    x = _images(2, 32, 32, seed=4)
+    a = np.asarray(jax.jit(conv.module.apply)({"params": params}, x))
+    b = np.asarray(jax.jit(taps.module.apply)({"params": params}, x))
+    assert np.abs(a).max() > 1.0
+    np.testing.assert_allclose(b, a, atol=1e-4 * np.abs(a).max())
+    with pytest.raises(ValueError, match="depthwise"):
+        build_vision("convnext_test", 32, depthwise="fft").init(jax.random.PRNGKey(0))
+
+
 def test_vit_small_parity_square_and_non_square(tmp_path):
     errs = _vit_parity("vit_test", (64, 64), tmp_path / "a", batch=2)
     print("vit_test 64x64 max|diff| per output:", errs)

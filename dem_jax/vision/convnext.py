@@ -87,18 +87,55 @@ def _ln(eps, dtype, name):
     return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=dtype, name=name)
 
 
+DEPTHWISE_IMPLS = ("conv", "taps")
+
+
+class DepthwiseConv7(nn.Module):
+    """7x7 depthwise conv (padding 3, bias), NHWC, as 49 shifted multiply-adds.
+
+    Same parameters as ``nn.Conv(C, (7, 7), feature_group_count=C)`` (``kernel [7, 7, 1, C]``,
+    ``bias [C]``), so checkpoints are shared; XLA fuses the taps into one elementwise kernel, which on
+    GPU avoids the grouped-convolution library call at small batch.
+    ``__call__(x [B, H, W, C]) -> [B, H, W, C]``.
+    """
+
+    dim: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (7, 7, 1, self.dim))
+        bias = self.param("bias", nn.initializers.zeros, (self.dim,))
+        x = x.astype(self.dtype)
+        k = kernel.astype(self.dtype)
+        h, w = x.shape[1], x.shape[2]
+        xp = jnp.pad(x, ((0, 0), (3, 3), (3, 3), (0, 0)))
+        out = bias.astype(self.dtype)
+        for i in range(7):
+            for j in range(7):
+                out = out + xp[:, i:i + h, j:j + w, :] * k[i, j, 0]
+        return out
+
+
 class ConvNeXtBlock(nn.Module):
-    """dwconv7x7 -> LN -> Linear(C,4C) -> GELU(erf) -> Linear(4C,C) -> x gamma -> + residual. NHWC."""
+    """dwconv7x7 -> LN -> Linear(C,4C) -> GELU(erf) -> Linear(4C,C) -> x gamma -> + residual. NHWC.
+
+    ``depthwise``: ``"conv"`` (grouped ``lax.conv``) or ``"taps"`` (:class:`DepthwiseConv7`); same params.
+    """
 
     dim: int
     eps: float
     gamma_init: float
     dtype: Any = jnp.float32
+    depthwise: str = "conv"
 
     @nn.compact
     def __call__(self, x):
-        h = nn.Conv(self.dim, (7, 7), padding=((3, 3), (3, 3)), feature_group_count=self.dim,
-                    dtype=self.dtype, name="depthwise_conv")(x)
+        if self.depthwise == "taps":
+            h = DepthwiseConv7(self.dim, self.dtype, name="depthwise_conv")(x)
+        else:
+            h = nn.Conv(self.dim, (7, 7), padding=((3, 3), (3, 3)), feature_group_count=self.dim,
+                        dtype=self.dtype, name="depthwise_conv")(x)
         h = _ln(self.eps, self.dtype, "layer_norm")(h)
         h = nn.Dense(4 * self.dim, dtype=self.dtype, name="pointwise_conv1")(h)
         h = nn.gelu(h, approximate=False)
@@ -113,6 +150,7 @@ class ConvNeXtStage(nn.Module):
     index: int
     config: ConvNeXtConfig
     dtype: Any = jnp.float32
+    depthwise: str = "conv"
 
     @nn.compact
     def __call__(self, x):
@@ -127,7 +165,8 @@ class ConvNeXtStage(nn.Module):
             x = nn.Conv(dim, (2, 2), strides=(2, 2), padding="VALID", dtype=self.dtype,
                         name="downsample_conv")(x)
         for j in range(c.depths[self.index]):
-            x = ConvNeXtBlock(dim, eps, c.layer_scale_init_value, self.dtype, name=f"layers_{j}")(x)
+            x = ConvNeXtBlock(dim, eps, c.layer_scale_init_value, self.dtype, self.depthwise,
+                              name=f"layers_{j}")(x)
         return x
 
 
@@ -139,6 +178,7 @@ class ConvNeXt(nn.Module):
         tokens, or ``"final"``. return_all: return a dict with every stage map ``stages`` (list of
         ``[B, H_s, W_s, C_s]``) and ``last_hidden_state`` ``[B, 1 + N_4, C_4]`` (pooled token first,
         final LN applied), as transformers does. dtype: compute dtype (params stay float32).
+      depthwise: ``"conv"`` or ``"taps"`` implementation of the 7x7 depthwise convs (same params).
     ``__call__(x [B, H, W, 3] float in [0, 1]) -> tokens float32 [B, N, C]``.
     """
 
@@ -146,10 +186,13 @@ class ConvNeXt(nn.Module):
     out_stage: int | str = 3
     return_all: bool = False
     dtype: Any = jnp.float32
+    depthwise: str = "conv"
 
     @nn.compact
     def __call__(self, x):
         c = self.config
+        if self.depthwise not in DEPTHWISE_IMPLS:
+            raise ValueError(f"depthwise must be one of {DEPTHWISE_IMPLS}, got {self.depthwise!r}")
         if x.ndim != 4 or x.shape[-1] != c.num_channels:
             raise ValueError(f"ConvNeXt expects [B, H, W, {c.num_channels}] images, got {x.shape}")
         final = self.out_stage == "final"
@@ -163,7 +206,7 @@ class ConvNeXt(nn.Module):
         last = c.num_stages if run_all else self.out_stage
         maps = []
         for k in range(last):
-            h = ConvNeXtStage(k, c, self.dtype, name=f"stages_{k}")(h)
+            h = ConvNeXtStage(k, c, self.dtype, self.depthwise, name=f"stages_{k}")(h)
             maps.append(h)
         norm = None
         if run_all:

@@ -1,0 +1,17 @@
+"""Ablation row: chunk length H=4, replanning every 2 step(s).
+
+Run: python train.py --config ablations/chunk_4.py --workdir runs/chunk_4
+CPU-sized: python train.py --config ablations/chunk_4.py:tiny
+"""
+import importlib.util
+from pathlib import Path
+
+_spec = importlib.util.spec_from_file_location("_ablation_base", Path(__file__).with_name("_base.py"))
+_base = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_base)
+
+
+def get_config(arg=None):
+    c = _base.dem_config(arg)
+    _base.set_chunk(c, 4)             # data.chunk=4, model.replan_every=2
+    return c

@@ -1,0 +1,173 @@
+"""Policy-call latency benchmark (the paper's Table II protocol).
+
+    python -m dem_jax.bench latency [--config small|full] [--batch 1 | --batch 8,32,128] [--json PATH]
+
+Protocol: batch 1, bf16 compute, 100 warm-up calls, then the median over >= 300 calls of
+``Policy.act`` each synced with ``block_until_ready``; calls/s = 1000 / median ms; mean GPU power
+sampled with NVML (``pynvml`` / nvidia-ml-py, if importable, else n/a) at 10 Hz in a thread during
+the timed calls, times the median latency = J/call. Rows: "DEM, cached" (instruction tokens cached,
+one jitted call) and "DEM, per-step" (tokenise on the host + language encoder inside the jitted call).
+Inputs (uint8 frames, state) live on the device, as with MJX renders. With several batch sizes the
+table also gives samples/s = batch * calls/s (throughput). Weights are random: latency only.
+
+``--config full``: ConvNeXt-B stage 3 at 256 px x 2 cameras + new100m head + NeoBERT-sized random
+language model (768-d, 28 layers). ``--config small``: a tiny ConvNeXt at 64 px, a 128-d head and
+a 2-layer BERT (for CPU smoke runs).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import threading
+import time
+
+import dem_jax  # noqa: F401  (XLA flags before jax)
+import jax
+import numpy as np
+
+from dem_jax.policy import Policy, PolicyConfig
+
+INSTRUCTION = "open the left drawer"
+
+
+def _configs(name: str) -> tuple[PolicyConfig, dict]:
+    """(policy config, language encoder kwargs) of a benchmark config."""
+    if name == "full":
+        return PolicyConfig(language_kind="neobert", language_random_init=True), {}
+    if name == "small":
+        from dem_jax.language import BertConfig
+        return (PolicyConfig(vision_encoder="convnext_test", image_size=64, head_dims=(128, 2, 4),
+                             language_kind="bert", language_random_init=True),
+                {"config": BertConfig(hidden_size=64, num_hidden_layers=2, num_attention_heads=2,
+                                      intermediate_size=128, add_pooler=False)})
+    raise ValueError(f"unknown bench config {name!r}; expected small or full")
+
+
+class PowerSampler:
+    """Mean board power [W] of GPU 0 via NVML, sampled every ``period`` s in a thread (None if n/a)."""
+
+    def __init__(self, period: float = 0.1):
+        self.period, self.samples, self._stop = period, [], threading.Event()
+        self.handle, self._thread = None, None
+        try:
+            import pynvml
+            pynvml.nvmlInit()
+            self.handle, self._nvml = pynvml.nvmlDeviceGetHandleByIndex(0), pynvml
+        except Exception:  # no NVML library / no GPU / package missing
+            self.handle = None
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.samples.append(self._nvml.nvmlDeviceGetPowerUsage(self.handle) / 1000.0)
+            self._stop.wait(self.period)
+
+    def __enter__(self):
+        if self.handle is not None:
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    @property
+    def mean_w(self) -> float | None:
+        return statistics.fmean(self.samples) if self.samples else None
+
+
+def time_calls(fn, warmup: int, iters: int) -> tuple[list[float], float | None]:
+    """Run ``fn(i)`` (returns a jax array) warmup + iters times; per-call ms and mean power [W]."""
+    for i in range(warmup):
+        fn(i).block_until_ready()
+    times = []
+    with PowerSampler() as power:
+        for i in range(iters):
+            t0 = time.perf_counter()
+            fn(i).block_until_ready()
+            times.append((time.perf_counter() - t0) * 1e3)
+    return times, power.mean_w
+
+
+def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int = 100, iters: int = 300,
+            dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
+            depthwise: str = "conv") -> list[dict]:
+    """Benchmark rows (one per mode and batch size); see the module docstring."""
+    cfg, lang_kw = _configs(config)
+    cfg.inference_dtype, cfg.language_vocab, cfg.vision_depthwise = dtype, vocab, depthwise
+    from dem_jax.language import make_language_encoder
+    language = make_language_encoder(cfg.language_kind, random_init=True, vocab_path=vocab, **lang_kw)
+    base = Policy.create(cfg, jax.random.key(seed), language=language)
+    # open the zero-initialised branches so every layer does real work on non-trivial values
+    base.params["head"] = jax.tree.map(lambda x: x + 0.01, base.params["head"])
+    rows = []
+    for per_step in (False, True):
+        cfg_m = PolicyConfig(**{**cfg.to_dict(), "language_per_step": per_step})
+        pol = Policy(cfg_m, base.params, base.normalizers, language)
+        for b in batches:
+            rng = np.random.default_rng(seed)
+            imgs = jax.device_put(rng.integers(0, 256, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3),
+                                               dtype=np.uint8))
+            state = jax.device_put(rng.normal(size=(b, cfg.proprio_dim)).astype(np.float32))
+            keys = list(jax.random.split(jax.random.key(seed + 1), warmup + iters))
+            t0 = time.perf_counter()
+            pol.act(imgs, state, INSTRUCTION, rng=keys[0]).block_until_ready()
+            compile_s = time.perf_counter() - t0
+            times, power = time_calls(lambda i: pol.act(imgs, state, INSTRUCTION, rng=keys[i]), warmup, iters)
+            med = statistics.median(times)
+            rows.append({"system": "DEM, per-step" if per_step else "DEM, cached", "batch": b,
+                         "median_ms": med, "p90_ms": float(np.percentile(times, 90)), "calls_per_s": 1000.0 / med,
+                         "samples_per_s": b * 1000.0 / med, "power_w": power,
+                         "j_per_call": None if power is None else power * med / 1e3, "first_call_s": compile_s,
+                         "retraces": pol.trace_count, "iters": iters, "warmup": warmup})
+    return rows
+
+
+def markdown(rows: list[dict], device: str) -> str:
+    lines = [f"Policy latency on {device} (bf16, random weights)", "",
+             "| system | batch | median ms | p90 ms | calls/s | samples/s | power W | J/call |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        pw = "n/a" if r["power_w"] is None else f"{r['power_w']:.0f}"
+        j = "n/a" if r["j_per_call"] is None else f"{r['j_per_call']:.2f}"
+        lines.append(f"| {r['system']} | {r['batch']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | "
+                     f"{r['calls_per_s']:.1f} | {r['samples_per_s']:.1f} | {pw} | {j} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m dem_jax.bench", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    lat = sub.add_parser("latency", help="Table II protocol: batch-1 policy-call latency")
+    lat.add_argument("--config", choices=("auto", "small", "full"), default="auto",
+                     help="auto: full on an accelerator, small on CPU")
+    lat.add_argument("--batch", default="1", help="batch size or comma list (e.g. 8,32,128)")
+    lat.add_argument("--warmup", type=int, default=100)
+    lat.add_argument("--iters", type=int, default=300)
+    lat.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
+    lat.add_argument("--vocab", default=None, help="WordPiece vocab.txt (default: MiniLM's)")
+    lat.add_argument("--depthwise", choices=("conv", "taps"), default="conv",
+                     help="ConvNeXt depthwise-conv implementation (same weights)")
+    lat.add_argument("--json", default="latency.json", help="output JSON path")
+    args = ap.parse_args(argv)
+    if args.iters < 1 or args.warmup < 0:
+        ap.error("--iters must be >= 1 and --warmup >= 0")
+    batches = tuple(int(x) for x in args.batch.split(",") if x)
+    dev = jax.devices()[0]
+    device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    config = args.config if args.config != "auto" else ("small" if dev.platform == "cpu" else "full")
+    rows = latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, depthwise=args.depthwise)
+    print(markdown(rows, device))
+    with open(args.json, "w") as fh:
+        json.dump({"device": device, "config": config, "dtype": args.dtype, "depthwise": args.depthwise,
+                   "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}, fh, indent=2)
+    print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,83 @@
+"""Benchmark the train step of any config: ``python -m dem_jax.training.bench --config dem.py:tiny``.
+
+Prints (and with ``--json`` writes) the compile time, the mean/median train-step wall time [ms] and the
+throughput [samples/s] at the config's global batch over all visible devices. Data comes from the synthetic
+source (same shapes as the loader) so the number measures the step, not video decoding; the batch is built
+once and re-used. Extra ``--config.key=value`` overrides apply (e.g. ``--config.batch_size=32``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+def run_bench(config, steps: int = 10, warmup: int = 2) -> dict:
+    """Time ``steps`` train steps after ``warmup`` (the first includes compilation). Returns the numbers."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from dem_jax.training import sharding, trainer
+
+    with config.unlocked():
+        config.data.source = "synthetic"
+    parts = trainer.setup(config)
+    mesh, step_fn = parts["mesh"], parts["step_fn"]
+    params, opt_state, consts, rng = parts["params"], parts["opt_state"], parts["consts"], parts["rng"]
+    batch = sharding.shard_batch(next(parts["source"]), mesh)
+    t0 = time.perf_counter()
+    params, opt_state, m = step_fn(params, opt_state, consts, batch, rng, jnp.int32(0))
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    for i in range(1, warmup):
+        params, opt_state, m = step_fn(params, opt_state, consts, batch, rng, jnp.int32(i))
+    jax.block_until_ready(m)
+    times = []
+    for i in range(steps):
+        t = time.perf_counter()
+        params, opt_state, m = step_fn(params, opt_state, consts, batch, rng, jnp.int32(warmup + i))
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t)
+    times = np.asarray(times)
+    return {"devices": jax.device_count(), "platform": jax.devices()[0].platform,
+            "device_kind": jax.devices()[0].device_kind, "global_batch": int(config.batch_size),
+            "first_step_s (compile+run)": round(compile_s, 2), "step_ms_mean": round(1e3 * times.mean(), 2),
+            "step_ms_median": round(1e3 * float(np.median(times)), 2), "step_ms_min": round(1e3 * times.min(), 2),
+            "samples_per_s": round(config.batch_size / float(np.median(times)), 2),
+            "params_per_group": trainer.count_by_group(params, parts["model"].labels),
+            "loss_last": float(m["loss"])}
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, help="config[:variant], e.g. dem.py:tiny")
+    p.add_argument("--steps", type=int, default=10, help="timed steps")
+    p.add_argument("--warmup", type=int, default=2, help="untimed steps (the first compiles)")
+    p.add_argument("--json", default="", help="also write the result to this JSON file")
+    known, rest = p.parse_known_args(argv)
+    overrides = []
+    for a in rest:
+        if not a.startswith("--config."):
+            p.error(f"unrecognised argument {a!r}")
+        overrides.append(a[len("--config."):])
+    import dem_jax  # noqa: F401  (XLA flags before jax starts)
+    from dem_jax.training.config_loader import ConfigKeyError, load_config
+    try:
+        config = load_config(known.config, overrides)
+    except (ConfigKeyError, FileNotFoundError, ValueError) as e:
+        p.error(str(e))
+    with config.unlocked():
+        config.log.progress = False
+    result = {"config": known.config, "overrides": overrides,
+              **run_bench(config, steps=known.steps, warmup=max(1, known.warmup))}
+    print(json.dumps(result, indent=1))
+    if known.json:
+        with open(known.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,75 @@
+"""Training data for the trainer: ``make_data(config, per_process_batch, workdir)``.
+
+Returns ``(source, stats, instructions, task_names)``: ``source`` is an iterator of numpy batches with
+``state_dict()/load_state_dict()``; ``stats`` LeRobot-style statistics (``observation.state``/``action`` mean,
+std); ``instructions[i]`` the text of ``task_index`` i (every language token is computed from this list once).
+
+``data.source``:
+
+* ``"synthetic"`` - :class:`dem_jax.training.synthetic_data.SyntheticSource` (tests, benchmark);
+* ``"lerobot"``   - the kitchen demonstrations under ``data.dataset_dir`` (the dem_jax.data loader). With
+  ``data.generate_if_missing`` and no dataset yet, the scripted experts first collect them (envs/collect.py).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+
+from dem_jax.training.synthetic_data import SyntheticSource
+
+
+def make_data(config, per_process_batch: int, workdir=None):
+    d = config.data
+    if d.source == "synthetic":
+        src = SyntheticSource(per_process_batch, d.chunk, d.image_size, d.num_cameras, d.num_tasks,
+                              d.state_dim, d.action_dim, seed=config.seed, process_index=jax.process_index())
+        return src, src.stats(), list(src.instructions), list(src.instructions)
+    if d.source == "lerobot":
+        return _lerobot(config, per_process_batch)
+    raise ValueError(f"unknown data.source {d.source!r}; expected 'synthetic' or 'lerobot'")
+
+
+def dataset_dirs(config) -> list[Path]:
+    """Per-task dataset roots: ``<dataset_dir>/<task>`` for each of ``data.tasks``, else every dataset below
+    ``data.dataset_dir`` (a single dataset root works too)."""
+    root = Path(config.data.dataset_dir)
+    if config.data.tasks:
+        return [root / t for t in config.data.tasks]
+    from dem_jax.data.kitchen_demos import find_datasets
+    return find_datasets(root)
+
+
+def _lerobot(config, per_process_batch: int):
+    d = config.data
+    root = Path(d.dataset_dir)
+    missing = ([t for t in d.tasks if not (root / t / "meta" / "info.json").is_file()] if d.tasks
+               else ([] if any(root.glob("**/meta/info.json")) else ["<any>"]))
+    if missing:
+        if not d.generate_if_missing or not d.tasks:
+            raise FileNotFoundError(f"no dataset for {missing} under {root}; collect demonstrations first "
+                                    "(python -m envs.collect) or set --config.data.generate_if_missing=True "
+                                    "with data.tasks")
+        generate_demos(config, missing)
+    from dem_jax.data.loader import DataLoader
+    # Multi-host: each process draws its own permutation (seed offset by the process index).
+    source = DataLoader([str(p) for p in dataset_dirs(config)], batch_size=per_process_batch, horizon=d.chunk,
+                        image_size=d.image_size, seed=config.seed + 7919 * jax.process_index(),
+                        num_workers=d.num_workers)
+    if len(source.cameras) != d.num_cameras:
+        raise ValueError(f"data.num_cameras={d.num_cameras} but the loader yields {len(source.cameras)} cameras")
+    instructions = list(source.instructions)
+    return source, source.stats(), instructions, instructions
+
+
+def generate_demos(config, tasks: list[str]) -> None:
+    """Collect ``data.collect.episodes_per_task`` scripted-expert demos for ``tasks`` (envs/collect.py)."""
+    from envs import collect
+    d, c = config.data, config.data.collect
+    print(f"[data] no demonstrations for {tasks} under {d.dataset_dir}: collecting {c.episodes_per_task} "
+          "per task with the scripted experts", flush=True)
+    rc = collect.main(["--tasks", ",".join(tasks), "--episodes", str(c.episodes_per_task),
+                       "--out", str(d.dataset_dir), "--resolution", str(c.resolution),
+                       "--num-worlds", str(c.num_worlds), "--seed", str(c.seed)])
+    if rc:
+        raise RuntimeError(f"demonstration collection failed (envs.collect exit code {rc})")

@@ -1,0 +1,164 @@
+"""The training loop: one jit-compiled data-parallel step, orbax checkpoints with exact resume, logging.
+
+``train(config, workdir, overwrite=False) -> summary dict``. Steps are counted as completed updates: the
+checkpoint at step ``n`` holds the params after ``n`` updates and the loader positioned at batch ``n``;
+step ``n``'s dropout-free randomness is ``fold_in(rng, n)``, so resuming reproduces the same trajectory.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import jax
+from absl import logging as absl_logging
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from dem_jax.training import checkpointing, sharding
+from dem_jax.training.config_loader import config_to_json_dict
+from dem_jax.training.data import make_data
+from dem_jax.training.logging import RunLogger, make_eval_hook
+from dem_jax.training.model import build_train_model
+from dem_jax.training.optimizer import count_by_group, make_optimizer
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss or gradient metric became NaN/Inf; ``step`` and ``metric`` name the first one."""
+
+    def __init__(self, step: int, metric: str, value: float, last_good: int | None):
+        self.step, self.metric, self.value, self.last_good = step, metric, value, last_good
+        super().__init__(f"non-finite {metric}={value} at step {step}; training stopped, the last good "
+                         f"checkpoint is step {last_good}")
+
+
+def make_train_step(loss_fn, tx, mesh, param_sh, opt_sh, consts_sh):
+    """``step(params, opt_state, consts, batch, rng, step) -> (params, opt_state, metrics)``, jitted over mesh.
+
+    Batch on the data axes, params/opt state per ``param_sh``/``opt_sh`` (replicated or FSDP), donated.
+    Metrics: ``loss``, the objective's aux scalars and ``grad_norm`` (before clipping), all float32 [].
+    """
+    rep = sharding.replicated(mesh)
+
+    def step_fn(params, opt_state, consts, batch, rng, step):
+        key = jax.random.fold_in(rng, step)
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, consts, batch, key)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        metrics = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads)}
+        return params, opt_state, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
+
+    return jax.jit(step_fn, in_shardings=(param_sh, opt_sh, consts_sh, sharding.data_sharding(mesh), rep, rep),
+                   out_shardings=(param_sh, opt_sh, rep), donate_argnums=(0, 1))
+
+
+def first_non_finite(metrics: dict) -> tuple[str, float] | None:
+    """The first (loss first, grad_norm last) non-finite metric as (name, value), else None."""
+    order = ["loss"] + [k for k in metrics if k not in ("loss", "grad_norm")] + ["grad_norm"]
+    for k in order:
+        if k in metrics and not math.isfinite(float(metrics[k])):
+            return k, float(metrics[k])
+    return None
+
+
+def setup(config, workdir: str | Path | None = None):
+    """Build mesh, data, model, optimizer and placed state (no checkpoint I/O). Returns a dict of parts."""
+    sharding.maybe_initialize_distributed()
+    mesh = sharding.make_mesh(config.sharding.fsdp_devices)
+    per_process = sharding.check_batch_size(config.batch_size, mesh)
+    source, stats, instructions, task_names = make_data(config, per_process, workdir)
+    rng = jax.random.key(config.seed)
+    k_init, k_train = jax.random.split(rng)
+    model = build_train_model(config, stats, instructions, k_init, task_names=task_names)
+    tx = make_optimizer(config.optim, model.labels, config.total_steps)
+    param_sh = sharding.param_shardings(model.params, mesh, config.sharding.fsdp_min_mb)
+    params = jax.device_put(model.params, param_sh)
+    opt_shapes = jax.eval_shape(tx.init, params)
+    opt_sh = sharding.param_shardings(opt_shapes, mesh, config.sharding.fsdp_min_mb)
+    opt_state = jax.jit(tx.init, out_shardings=opt_sh)(params)
+    consts_sh = jax.tree.map(lambda _: sharding.replicated(mesh), model.consts)
+    consts = jax.device_put(model.consts, consts_sh)
+    step_fn = make_train_step(model.loss_fn, tx, mesh, param_sh, opt_sh, consts_sh)
+    return dict(mesh=mesh, source=source, model=model, tx=tx, params=params, opt_state=opt_state,
+                consts=consts, rng=k_train, step_fn=step_fn, param_sh=param_sh)
+
+
+def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int | None = None) -> dict:
+    """Train ``config`` in ``workdir`` (auto-resume from its latest checkpoint unless ``overwrite``).
+
+    ``stop_after``: stop (after saving) once this many total steps are done, without changing the schedule
+    (used to test interruption). Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
+    Raises :class:`NonFiniteError` on a non-finite metric (pending saves are finished first).
+    """
+    absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
+    workdir = Path(workdir)
+    ckpt_dir = workdir / "checkpoints"
+    if overwrite and jax.process_index() == 0:
+        checkpointing.clear(ckpt_dir)
+        (workdir / "metrics.jsonl").unlink(missing_ok=True)
+    workdir.mkdir(parents=True, exist_ok=True)
+    parts = setup(config, workdir)
+    model, source, step_fn, mesh = parts["model"], parts["source"], parts["step_fn"], parts["mesh"]
+    params, opt_state, consts, rng = parts["params"], parts["opt_state"], parts["consts"], parts["rng"]
+    c = config.checkpoint
+    ckpt = checkpointing.Checkpointer(ckpt_dir, every=c.every, keep=c.keep, keep_best=c.keep_best,
+                                      async_save=c.async_save)
+    start = 0
+    latest = ckpt.latest_step()
+    if latest is not None:
+        r = ckpt.restore(latest, params, opt_state, rng)
+        params, opt_state, rng, start = r["params"], r["opt_state"], r["rng"], r["step"]
+        source.load_state_dict(r["loader"])
+    total = config.total_steps if stop_after is None else min(config.total_steps, stop_after)
+    log = RunLogger(workdir, config.total_steps, start, progress=config.log.progress,
+                    tensorboard=config.log.tensorboard, jsonl=config.log.jsonl)
+    counts = count_by_group(params, model.labels)
+    log.write(f"[train] {jax.device_count()} devices, mesh {dict(mesh.shape)}, params per group {counts}, "
+              + (f"resumed from step {start}" if latest is not None else "from scratch"))
+    evaluator = make_eval_hook(config.get("eval"))
+    cfg_json = config_to_json_dict(config)
+    pending: list[tuple[int, dict]] = []
+    losses: dict[int, float] = {}
+    since_save: list[float] = []
+    last_good = latest
+
+    def drain(step_now):
+        """Host-read pending metrics in order; log them; raise on the first non-finite one."""
+        nonlocal pending
+        host = jax.device_get(pending)
+        pending = []
+        for s, m in host:
+            bad = first_non_finite(m)
+            if bad is not None:
+                ckpt.wait()
+                log.close()
+                raise NonFiniteError(s, bad[0], bad[1], last_good)
+            losses[s] = float(m["loss"])
+            since_save.append(float(m["loss"]))
+            if config.log.every and (s % config.log.every == 0 or s == step_now):
+                log.log(s, {k: float(v) for k, v in m.items()})
+
+    step = start
+    try:
+        while step < total:
+            batch = sharding.shard_batch(next(source), mesh)
+            params, opt_state, metrics = step_fn(params, opt_state, consts, batch, rng, jnp.int32(step))
+            step += 1
+            pending.append((step, metrics))
+            final = step == total
+            save = ckpt.should_save(step, final=final)
+            if save or final or (config.log.every and step % config.log.every == 0):
+                drain(step)
+            if save:
+                best = {"loss": float(np.mean(since_save))} if since_save else None
+                ckpt.save(step, params, opt_state, rng, source.state_dict(), cfg_json, model.norm_stats, best)
+                since_save.clear()
+                last_good = step
+            if evaluator is not None and step % config.eval.every == 0:
+                log.log_eval(step, evaluator(params, step))
+    finally:
+        ckpt.close()
+        if hasattr(source, "close"):
+            source.close()
+    log.close()
+    return {"start_step": start, "end_step": step, "losses": losses, "counts": counts}

@@ -1,0 +1,183 @@
+"""Tests of the assembled policy (dem_jax/policy.py): one jitted act call, loss, errors, normalisers."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dem_jax.normalization import Normalizer
+from dem_jax.policy import Policy, PolicyConfig
+
+TINY = dict(vision_encoder="convnext_test", image_size=32, head_dims=(32, 2, 4), chunk=4, proprio_dim=5,
+            action_dim=3)
+
+
+def _open_head(params, seed=3):
+    """Randomise the zero-initialised head tensors so every branch (and the vision tower) matters."""
+    flat = jax.tree_util.tree_flatten_with_path(params["head"])[0]
+    keys = iter(jax.random.split(jax.random.key(seed), len(flat)))
+    head = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(next(keys), x.shape) if not np.any(np.asarray(x))
+                        else x, params["head"])
+    return {**params, "head": head}
+
+
+@pytest.fixture(scope="module")
+def pol():
+    return Policy.create(PolicyConfig(**TINY, language_kind="minilm"), jax.random.key(0))
+
+
+def _obs(b=2, seed=0, size=40):
+    rng = np.random.default_rng(seed)
+    return (rng.integers(0, 256, (b, 2, size, size, 3), dtype=np.uint8),
+            rng.normal(size=(b, 5)).astype(np.float32))
+
+
+def test_act_shapes_and_no_recompile(pol):
+    imgs, st = _obs()
+    a = pol.act(imgs, st, "open the left drawer", rng=jax.random.key(1))
+    assert a.shape == (2, 4, 3) and a.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(a)))
+    n = pol.trace_count
+    a2 = pol.act(imgs + 1, st * 2, "open the left drawer", rng=jax.random.key(2))
+    a3 = pol.act(imgs, st, ["close the door", "pick the cup"], rng=jax.random.key(3))
+    assert pol.trace_count == n and pol._act_jit._cache_size() == n
+    assert float(jnp.abs(a2 - a).max()) > 0 and a3.shape == (2, 4, 3)
+    tok, mask = pol.language.encode(["close the door"])
+    a4 = pol.act(imgs, st, (tok, mask), rng=jax.random.key(3))  # cached tokens, broadcast over B
+    assert pol.trace_count == n and a4.shape == (2, 4, 3)
+
+
+def test_zero_head_gives_z0_times_std_plus_mean(pol):
+    imgs, st = _obs()
+    old = dict(pol.normalizers)
+    try:
+        pol.set_normalizers(action=Normalizer.from_mean_std([1.0, -2.0, 3.0], [0.5, 2.0, 4.0]))
+        z0 = jax.random.normal(jax.random.key(4), (2, 4, 3))
+        a = pol.act(imgs, st, "open the left drawer", z0=z0)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(z0) * [0.5, 2.0, 4.0] + [1.0, -2.0, 3.0], rtol=1e-6)
+    finally:
+        pol.normalizers = old
+
+
+def test_inference_params_cast_once_and_follow_replacement():
+    pol = Policy.create(PolicyConfig(**TINY, language_kind="none", vision_depthwise="taps"), jax.random.key(5))
+    ip = pol.inference_params()
+    assert {x.dtype for x in jax.tree.leaves({k: ip[k] for k in ("vision", "head")})} == {jnp.dtype(jnp.bfloat16)}
+    assert pol.inference_params() is ip  # cached: no per-call casts
+    imgs, st = _obs()
+    z0 = jax.random.normal(jax.random.key(6), (2, 4, 3))
+    a = pol.act(imgs, st, "x", z0=z0)
+    pol.params = _open_head(pol.params)  # a new tree -> a new cast, same compiled function
+    b = pol.act(imgs, st, "x", z0=z0)
+    assert pol.inference_params() is not ip and float(jnp.abs(b - a).max()) > 0
+    pol.params["head"] = jax.tree.map(jnp.zeros_like, pol.params["head"])  # top-level replacement
+    np.testing.assert_array_equal(np.asarray(pol.act(imgs, st, "x", z0=z0)), np.asarray(a))
+    assert pol.trace_count == 1
+
+
+def test_bad_inputs_raise_clear_errors(pol):
+    imgs, st = _obs()
+    k = jax.random.key(0)
+    with pytest.raises(ValueError, match="uint8"):
+        pol.act(imgs.astype(np.float32), st, "x", rng=k)
+    with pytest.raises(ValueError, match=r"\[B, K, H, W, 3\]"):
+        pol.act(imgs[:, 0], st, "x", rng=k)
+    with pytest.raises(ValueError, match="cameras"):
+        pol.act(imgs[:, :1], st, "x", rng=k)
+    with pytest.raises(ValueError, match="state must be"):
+        pol.act(imgs, st[:, :4], "x", rng=k)
+    with pytest.raises(ValueError, match="exactly one"):
+        pol.act(imgs, st, "x")
+    with pytest.raises(ValueError, match="instructions for a batch"):
+        pol.act(imgs, st, ["a", "b", "c"], rng=k)
+    with pytest.raises(ValueError, match="max_language_tokens"):
+        pol.act(imgs, st, " ".join(["drawer"] * 40), rng=k)
+    with pytest.raises(ValueError, match="cached instruction"):
+        pol.act(imgs, st, (jnp.zeros((2, 32, 7)), jnp.ones((2, 32), bool)), rng=k)
+
+
+def test_per_step_language_matches_cached(pol):
+    imgs, st = _obs(b=1)
+    z0 = jax.random.normal(jax.random.key(5), (1, 4, 3))
+    params = _open_head(pol.params)
+    step = Policy(PolicyConfig(**TINY, language_kind="minilm", language_per_step=True), params, None, pol.language)
+    cached = Policy(PolicyConfig(**TINY, language_kind="minilm"), params, None, pol.language)
+    a_step = step.act(imgs, st, "open the left drawer", z0=z0)
+    a_cached = cached.act(imgs, st, "open the left drawer", z0=z0)
+    a_other = cached.act(imgs, st, "close the microwave", z0=z0)
+    np.testing.assert_allclose(np.asarray(a_step), np.asarray(a_cached), rtol=1e-4, atol=1e-5)
+    assert float(jnp.abs(a_other - a_cached).max()) > 1e-5
+
+
+def test_loss_and_gradients_and_freeze(pol):
+    imgs, st = _obs(b=3, size=32)
+    tok, mask = pol.language.encode(["a", "b", "c"])
+    batch = {"images": imgs, "state": st, "actions": np.random.default_rng(0).normal(size=(3, 4, 3)),
+             "lang_tokens": tok, "lang_mask": mask}
+    params = _open_head(pol.params)
+    (loss, aux), g = jax.jit(jax.value_and_grad(lambda p: pol.loss_fn(p, batch, jax.random.key(0)), has_aux=True))(params)
+    assert np.isfinite(float(loss)) and {"raw_mse", "loss_mf", "disp"} <= set(aux)
+    gv = sum(float(jnp.abs(x).sum()) for x in jax.tree.leaves(g["vision"]))
+    gh = sum(float(jnp.abs(x).sum()) for x in jax.tree.leaves(g["head"]))
+    assert gv > 0 and gh > 0 and np.isfinite(gv) and np.isfinite(gh)
+    assert set(jax.tree.leaves(pol.param_labels())) == {"vision", "head"}
+    frozen = Policy(PolicyConfig(**TINY, language_kind="minilm", freeze_vision=True), params, None, pol.language)
+    g2 = jax.jit(jax.grad(lambda p: frozen.loss_fn(p, batch, jax.random.key(0))[0]))(params)
+    assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(g2["vision"]))
+    assert set(jax.tree.leaves(frozen.param_labels())) == {"frozen", "head"}
+
+
+def test_trainable_language_gets_params_and_gradients():
+    from dem_jax.language import BertConfig, make_language_encoder
+    enc = make_language_encoder("bert", random_init=True, config=BertConfig(
+        hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32, add_pooler=False))
+    cfg = PolicyConfig(**TINY, language_kind="bert", freeze_language=False)
+    p = Policy.create(cfg, jax.random.key(1), language=enc)
+    assert "language" in p.params and "language" in jax.tree.leaves(p.param_labels())
+    params = _open_head(p.params)
+    ids, mask = p.language.tokenize(["open the drawer", "close it"])
+    imgs, st = _obs(b=2, size=32)
+    batch = {"images": imgs, "state": st, "actions": np.zeros((2, 4, 3), np.float32), "lang_ids": ids,
+             "lang_mask": mask}
+    g = jax.jit(jax.grad(lambda q: p.loss_fn(q, batch, jax.random.key(0))[0]))(params)
+    assert sum(float(jnp.abs(x).sum()) for x in jax.tree.leaves(g["language"])) > 0
+
+
+def test_config_dict_and_cached_kind_and_normaliser_fit():
+    with pytest.raises(TypeError, match="unknown"):
+        PolicyConfig.from_dict({"head_size": "small", "bogus": 1})
+    assert PolicyConfig.from_dict({"bogus": 1}, ignore_unknown=True).head_size == "new100m"
+    d = PolicyConfig().to_dict(dem_only=True)
+    assert d["head_size"] == "new100m" and d["freeze_vision"] is False and "inference_dtype" not in d
+    with pytest.raises(ValueError, match="language_dim"):
+        Policy.create(PolicyConfig(**TINY, language_kind="cached"), jax.random.key(0))
+    p = Policy(PolicyConfig(**TINY, language_kind="cached", language_dim=6), {})
+    rng = np.random.default_rng(0)
+    acts, states = rng.normal(2, 3, (100, 4, 3)), rng.normal(size=(100, 5))
+    p.fit_normalizers(acts, states)
+    np.testing.assert_allclose(np.asarray(p.normalizers["action"].scale),
+                               acts.reshape(-1, 3).std(0, ddof=1), rtol=1e-5)
+    with pytest.raises(ValueError, match="dim 3"):
+        p.set_normalizers(action=Normalizer.identity(4))
+    with pytest.raises(ValueError, match="no language encoder"):
+        p.language_inputs("open", 1)
+
+
+@pytest.mark.slow
+def test_full_size_act_random_weights():
+    """ConvNeXt-B stage 3 + new100m head, 768-d cached language tokens: act -> finite [1, 16, 12]."""
+    cfg = PolicyConfig(language_kind="cached", language_dim=768)
+    pol = Policy.create(cfg, jax.random.key(0))
+    n_vis = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(pol.params["vision"]))
+    n_head = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(pol.params["head"]))
+    assert (n_vis, n_head) == (87_566_464, 107_325_708)
+    params = _open_head(pol.params)
+    pol.params = params
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 256, (1, 2, 256, 256, 3), dtype=np.uint8)
+    st = rng.normal(size=(1, 16)).astype(np.float32)
+    lang = (jnp.asarray(rng.normal(size=(1, 32, 768)), jnp.float32), jnp.arange(32)[None] < 6)
+    a = pol.act(imgs, st, lang, rng=jax.random.key(1))
+    assert a.shape == (1, 16, 12) and np.all(np.isfinite(np.asarray(a)))
+    n = pol.trace_count
+    a2 = pol.act(imgs, st, lang, rng=jax.random.key(2))
+    assert pol.trace_count == n == 1 and pol._act_jit._cache_size() == 1
+    assert float(jnp.abs(a2 - a).max()) > 0

@@ -1,0 +1,88 @@
+"""Config resolution, variants, overrides, unknown-key errors and the ablation configs."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dem_jax.training.config_loader import (ConfigKeyError, REPO_ROOT, load_config, prepare_argv,
+                                            resolve_config_path)
+
+ABLATIONS = sorted(p.stem for p in (REPO_ROOT / "configs" / "ablations").glob("*.py") if not p.stem.startswith("_"))
+
+
+def test_bare_name_path_and_variant_resolve():
+    p, arg = resolve_config_path("dem.py:tiny")
+    assert p == REPO_ROOT / "configs" / "dem.py" and arg == "tiny"
+    assert resolve_config_path(str(REPO_ROOT / "configs" / "dem.py"))[0] == p
+    assert resolve_config_path("head_act.py")[0].name == "head_act.py"
+    assert resolve_config_path("ablations/head_act.py")[0].parent.name == "ablations"
+    with pytest.raises(FileNotFoundError, match="dem.py"):
+        resolve_config_path("dme.py")
+
+
+def test_paper_recipe_and_tiny_variant():
+    c = load_config("dem.py")
+    assert (c.optim.head_lr, c.optim.vision_lr, c.optim.weight_decay) == (1e-4, 5e-5, 1e-4)
+    assert (c.optim.b1, c.optim.b2, c.optim.eps, c.optim.grad_clip) == (0.9, 0.95, 1e-8, 1.0)
+    assert (c.model.dispersive_weight, c.model.ratio_r_eq_t, c.data.chunk, c.total_steps) == (0.25, 0.5, 16, 300_000)
+    assert (c.model.head_size, c.model.language, c.model.freeze_vision) == ("new100m", "neobert", False)
+    t = load_config("dem.py:tiny")
+    assert t.data.image_size == 64 and t.model.language == "minilm" and t.data.generate_if_missing
+    with pytest.raises(ValueError, match="variant"):
+        load_config("dem.py:nope")
+
+
+def test_overrides_and_nearest_key_error():
+    c = load_config("dem.py:test", ["optim.head_lr=3e-3", "data.tasks=('A','B')", "model.vision=convnext_test"])
+    assert c.optim.head_lr == 3e-3 and tuple(c.data.tasks) == ("A", "B")
+    with pytest.raises(ConfigKeyError, match=r"optim\.head_lr"):
+        load_config("dem.py", ["optim.head_lrr=1"])
+    with pytest.raises(ConfigKeyError, match=r"model\.dispersive_weight"):
+        prepare_argv(["train.py", "--config", "dem.py", "--config.model.dispersive_wieght=0.1"])
+    argv = prepare_argv(["train.py", "--config=dem.py:tiny", "--config.batch_size=8"])
+    assert argv[1] == f"--config={REPO_ROOT / 'configs' / 'dem.py'}:tiny"
+
+
+def test_cli_unknown_key_is_a_clean_error():
+    r = subprocess.run([sys.executable, str(REPO_ROOT / "train.py"), "--config", "dem.py:test",
+                        "--config.optim.grad_clp=2"], capture_output=True, text=True, cwd=REPO_ROOT, timeout=120)
+    assert r.returncode != 0
+    assert "optim.grad_clip" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("name", ABLATIONS)
+def test_every_ablation_row_loads(name):
+    full = load_config(f"ablations/{name}.py")
+    tiny = load_config(f"ablations/{name}.py:tiny")
+    assert tiny.data.image_size == 64
+    if name.startswith("chunk_"):
+        h = int(name.split("_")[1])
+        assert full.data.chunk == h and full.model.replan_every == max(1, h // 2)
+    if name.startswith("head_"):
+        assert full.model.head == name[len("head_"):].replace("meanflow", "meanflow")
+        assert full.model.num_sample_steps == {"meanflow": 1, "flow_matching": 10, "diffusion": 16, "act": 1}[
+            full.model.head]
+    assert '"""' in (REPO_ROOT / "configs" / "ablations" / f"{name}.py").read_text().split("\n")[0]
+    assert f"--config ablations/{name}.py" in (REPO_ROOT / "configs" / "ablations" / f"{name}.py").read_text()
+
+
+def test_ablation_set_covers_the_paper_tables():
+    expected = {"vision_convnext_b_frozen", "vision_convnext_b_finetuned", "vision_vit_b16", "lang_none",
+                "lang_one_hot", "lang_minilm", "lang_neobert_frozen", "lang_neobert_finetuned", "head_meanflow",
+                "head_flow_matching", "head_diffusion", "head_act", "chunk_16", "chunk_8", "chunk_4", "chunk_2",
+                "chunk_1"}
+    assert expected <= set(ABLATIONS)
+
+
+def test_every_dem_config_field_is_commented():
+    src = (REPO_ROOT / "configs" / "dem.py").read_text()
+    body = src.split("if arg in (None,")[0]
+    fields = [ln for ln in body.splitlines() if re.match(r"\s+c\.[\w.]+ = (?!ml_collections)", ln)]
+    assert len(fields) > 40
+    uncommented = [ln for ln in fields if "#" not in ln]
+    # a field may instead be documented by the comment line(s) right above it
+    lines = body.splitlines()
+    uncommented = [ln for ln in uncommented if not lines[lines.index(ln) - 1].strip().startswith("#")]
+    assert not uncommented, uncommented

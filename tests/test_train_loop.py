@@ -1,0 +1,78 @@
+"""Trainer: optimizer groups, a short run, in-process exact resume, non-finite stop, params-only restore."""
+import json
+
+import jax
+import numpy as np
+import optax
+import pytest
+
+from dem_jax.training import NonFiniteError, load_config, train
+from dem_jax.training import synthetic_data
+from dem_jax.training.checkpointing import restore_params
+from dem_jax.training.optimizer import apply_no_update, make_optimizer
+
+
+def _cfg(*overrides):
+    return load_config("dem.py:test", ["total_steps=6", "checkpoint.every=3", *overrides])
+
+
+def test_frozen_params_have_no_optimizer_state_and_no_update():
+    c = _cfg()
+    params = {"head": {"w": np.ones((3, 3), np.float32)}, "vision": {"stages_3": {"k": np.ones((5,), np.float32)},
+                                                                       "stages_0": {"k": np.ones((4,), np.float32)}}}
+    labels = {"head": {"w": "head"}, "vision": {"stages_3": {"k": "vision"}, "stages_0": {"k": "frozen"}}}
+    labels = apply_no_update(labels, [r"^vision/stages_3/"])
+    assert labels["vision"]["stages_3"]["k"] == "frozen"
+    tx = make_optimizer(c.optim, labels, 10)
+    state = tx.init(params)
+    n_state = sum(x.size for x in jax.tree.leaves(state) if getattr(x, "ndim", 0) > 0)
+    assert n_state == 2 * 9  # Adam mu + nu of the head only
+    grads = jax.tree.map(lambda x: np.full_like(x, 1e3), params)
+    upd, _ = tx.update(grads, state, params)
+    assert np.all(np.asarray(upd["vision"]["stages_0"]["k"]) == 0)
+    assert np.all(np.asarray(upd["vision"]["stages_3"]["k"]) == 0)
+    # clipping sees only trainable grads: a huge frozen grad does not shrink the head update
+    g2 = {"head": grads["head"], "vision": jax.tree.map(lambda x: np.full_like(x, 1e9), params["vision"])}
+    upd2, _ = tx.update(g2, state, params)
+    np.testing.assert_allclose(upd2["head"]["w"], upd["head"]["w"])
+    assert float(optax.tree.norm(upd["head"])) > 0
+
+
+def test_train_then_exact_resume_in_process(tmp_path):
+    straight = train(_cfg(), tmp_path / "a")
+    assert straight["start_step"] == 0 and straight["end_step"] == 6 and sorted(straight["losses"]) == list(range(1, 7))
+    first = train(_cfg(), tmp_path / "b", stop_after=3)
+    assert first["end_step"] == 3
+    resumed = train(_cfg(), tmp_path / "b")
+    assert resumed["start_step"] == 3 and resumed["end_step"] == 6
+    for s in range(4, 7):
+        assert abs(resumed["losses"][s] - straight["losses"][s]) <= 1e-6
+    pa, stats_a, cfg_a = restore_params(tmp_path / "a")
+    pb, _, _ = restore_params(tmp_path / "b")
+    for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert set(stats_a) == {"state", "action"} and cfg_a["model"]["head"] == "meanflow"
+    lines = [json.loads(ln) for ln in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == list(range(1, 7)) and all("steps_per_s" in r for r in lines)
+    # --overwrite starts from scratch
+    again = train(_cfg(), tmp_path / "a", overwrite=True, stop_after=1)
+    assert again["start_step"] == 0
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    orig = synthetic_data.SyntheticSource.__next__
+
+    def poisoned(self):
+        i = self.position
+        b = orig(self)
+        if i == 4:  # the 5th step's batch (statistics are computed from batch() and stay finite)
+            b["state"] = b["state"] * np.nan
+        return b
+
+    monkeypatch.setattr(synthetic_data.SyntheticSource, "__next__", poisoned)
+    with pytest.raises(NonFiniteError) as e:
+        train(_cfg(), tmp_path)
+    assert e.value.step == 5 and e.value.metric == "loss" and e.value.last_good == 3
+    assert "loss" in str(e.value) and "step 5" in str(e.value)
+    params, _, _ = restore_params(tmp_path)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))

@@ -1,0 +1,43 @@
+"""Train DEM: ``python train.py --config dem.py[:variant] [--workdir W] [--overwrite] [--config.key=value ...]``.
+
+Bare config names resolve in ``configs/`` (and ``configs/ablations/``); ``--workdir`` defaults to
+``runs/<config>[_<variant>]``. A run resumes automatically from the latest checkpoint in its workdir.
+"""
+import sys
+
+import dem_jax  # noqa: F401  (XLA flags before jax starts)
+from dem_jax.training.config_loader import ConfigKeyError, prepare_argv, workdir_default
+
+try:
+    _ARGV = prepare_argv(sys.argv)
+except (ConfigKeyError, FileNotFoundError, ValueError) as e:
+    sys.exit(f"train.py: {e}")
+
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "config file[:variant]", lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "run directory (checkpoints, logs); default runs/<config>")
+_OVERWRITE = flags.DEFINE_bool("overwrite", False, "delete the workdir's checkpoints and start fresh")
+_STOP_AFTER = flags.DEFINE_integer("stop_after", None, "stop after this many total steps (schedule unchanged)")
+
+
+def main(argv):
+    del argv
+    from dem_jax.training import trainer
+    spec = next((a.split("=", 1)[1] if a.startswith("--config=") else sys.argv[i + 1]
+                 for i, a in enumerate(sys.argv) if a == "--config" or a.startswith("--config=")), "dem.py")
+    workdir = _WORKDIR.value or workdir_default(spec)
+    try:
+        summary = trainer.train(_CONFIG.value, workdir, overwrite=_OVERWRITE.value, stop_after=_STOP_AFTER.value)
+    except trainer.NonFiniteError as e:
+        sys.exit(f"train.py: {e}")
+    losses = summary["losses"]
+    if losses:
+        steps = sorted(losses)
+        print(f"[train] steps {summary['start_step']} -> {summary['end_step']}: loss {losses[steps[0]]:.4f} "
+              f"(step {steps[0]}) -> {losses[steps[-1]]:.4f} (step {steps[-1]}); workdir {workdir}")
+
+
+if __name__ == "__main__":
+    app.run(main, argv=_ARGV)
