@@ -26,6 +26,7 @@ import time
 
 import dem_jax  # noqa: F401  (XLA flags before jax)
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dem_jax.policy import Policy, PolicyConfig
@@ -95,12 +96,14 @@ def time_calls(fn, warmup: int, iters: int) -> tuple[list[float], float | None]:
 
 def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int = 100, iters: int = 300,
             dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
-            depthwise: str = "conv") -> list[dict]:
+            depthwise: str = "taps") -> list[dict]:
     """Benchmark rows (one per mode and batch size); see the module docstring."""
     cfg, lang_kw = _configs(config)
     cfg.inference_dtype, cfg.language_vocab, cfg.vision_depthwise = dtype, vocab, depthwise
     from dem_jax.language import make_language_encoder
-    language = make_language_encoder(cfg.language_kind, random_init=True, vocab_path=vocab, **lang_kw)
+    # the per-step row runs the language encoder inside the call: in the inference dtype too
+    language = make_language_encoder(cfg.language_kind, random_init=True, vocab_path=vocab,
+                                     dtype=jnp.dtype(dtype), **lang_kw)
     base = Policy.create(cfg, jax.random.key(seed), language=language)
     # open the zero-initialised branches so every layer does real work on non-trivial values
     base.params["head"] = jax.tree.map(lambda x: x + 0.01, base.params["head"])
@@ -150,7 +153,7 @@ def main(argv=None) -> int:
     lat.add_argument("--iters", type=int, default=300)
     lat.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     lat.add_argument("--vocab", default=None, help="WordPiece vocab.txt (default: MiniLM's)")
-    lat.add_argument("--depthwise", choices=("conv", "taps"), default="conv",
+    lat.add_argument("--depthwise", choices=("conv", "taps"), default="taps",
                      help="ConvNeXt depthwise-conv implementation (same weights)")
     lat.add_argument("--json", default="latency.json", help="output JSON path")
     args = ap.parse_args(argv)

@@ -72,7 +72,7 @@ class PolicyConfig:
     language_per_step: bool = False
     nfe: int = 1
     head_dims: tuple | None = None  # (d, depth, heads) overriding head_size (small test heads)
-    vision_depthwise: str = "conv"  # ConvNeXt 7x7 depthwise impl: "conv" (grouped conv) | "taps" (fused)
+    vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise impl: "taps" (fused, faster on GPU) | "conv"
 
     @classmethod
     def from_dict(cls, d: dict, ignore_unknown: bool = False) -> "PolicyConfig":
@@ -212,8 +212,13 @@ class Policy:
         key = (id(self.params),) + tuple(id(v) for v in self.params.values())
         if self._infer_cache is None or self._infer_cache[0] != key:
             dt = _dtype(self.config.inference_dtype)
-            cast = {k: jax.tree.map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, v)
-                    for k, v in self.params.items() if k in ("vision", "head")}
+            def to(tree, d):
+                return jax.tree.map(lambda x: x.astype(d) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+            cast = {k: to(v, dt) for k, v in self.params.items() if k in ("vision", "head")}
+            if self.config.language_per_step and self.language is not None:
+                # language weights in the encoder's own compute dtype (cast once, not per call)
+                ldt = getattr(self.language.module, "dtype", None) or jnp.float32
+                cast["language"] = to(self.params.get("language", self.language.params), ldt)
             self._infer_cache = (key, {**self.params, **cast})
         return self._infer_cache[1]
 
@@ -310,7 +315,7 @@ class Policy:
             ids, mask = self.language.tokenize(texts)
             ids = np.pad(ids, ((0, 0), (0, self.language.max_tokens - ids.shape[1])))
             mask = np.pad(mask, ((0, 0), (0, self.language.max_tokens - mask.shape[1])))
-            lp = self.params.get("language", self.language.params)
+            lp = self.inference_params()["language"]
             return self._broadcast(dict(lang_ids=jnp.asarray(ids), lang_mask=jnp.asarray(mask), lang_params=lp), batch)
         key = tuple(texts)
         if key not in self._tok_cache:  # device arrays per instruction batch (no host work per call)

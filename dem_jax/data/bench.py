@@ -1,0 +1,66 @@
+"""Loader throughput benchmark (prints numbers; no assertions).
+
+    python -m dem_jax.data.bench --size 64 --workers 2
+    python -m dem_jax.data.bench --size 256 --workers 2 --episodes 16
+
+Writes a synthetic dataset (two cameras, --episodes x --length frames at --size^2) to a temporary
+directory, then times ``DataLoader`` batches of --batch samples (H = --horizon) for --epochs
+epochs after a warm-up batch. Each sample decodes two camera frames, so samples/s x 2 is the
+decoded frames/s.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from dem_jax.data.loader import DataLoader
+from dem_jax.data.synthetic import make_synthetic_dataset
+
+
+def bench(root: Path, size: int, workers: int, batch: int, horizon: int, epochs: float,
+          image_size: int | None, shard_episodes: int | None) -> dict:
+    with DataLoader(root, batch_size=batch, horizon=horizon, image_size=image_size, seed=0,
+                    num_workers=workers, shard_episodes=shard_episodes, prefetch=1) as dl:
+        next(dl)  # warm-up: first shard
+        n = max(1, int(epochs * dl.batches_per_epoch))
+        t0 = time.perf_counter()
+        for _ in range(n):
+            next(dl)
+        dt = time.perf_counter() - t0
+    return {"size": size, "image_size": image_size or size, "workers": workers, "batch": batch,
+            "batches": n, "seconds": round(dt, 3), "samples_per_s": round(n * batch / dt, 1)}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--size", type=int, default=64, help="stored frame size")
+    p.add_argument("--image-size", type=int, default=None, help="loader output size (default: --size)")
+    p.add_argument("--workers", type=int, nargs="+", default=[2])
+    p.add_argument("--episodes", type=int, default=24)
+    p.add_argument("--length", type=int, default=120)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--horizon", type=int, default=16)
+    p.add_argument("--epochs", type=float, default=1.0)
+    p.add_argument("--shard-episodes", type=int, default=None, help="default: sized by cache_gb")
+    p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
+                   help="auto: what envs.collect writes (yuv444p below 128 px, else yuv420p)")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        pix_fmt = args.pix_fmt if args.pix_fmt != "auto" else ("yuv444p" if args.size < 128
+                                                               else "yuv420p")
+        make_synthetic_dataset(Path(tmp) / "ds", args.episodes, (args.length, args.length), args.size,
+                               pix_fmt=pix_fmt)
+        write_s = time.perf_counter() - t0
+        print(json.dumps({"wrote_episodes": args.episodes, "pix_fmt": pix_fmt, "frames": args.episodes * args.length,
+                          "seconds": round(write_s, 2)}))
+        for w in args.workers:
+            print(json.dumps(bench(Path(tmp) / "ds", args.size, w, args.batch, args.horizon,
+                                   args.epochs, args.image_size, args.shard_episodes)))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,283 @@
+"""LeRobot v2.1 per-episode dataset layout: constants, metadata I/O and the reader.
+
+Layout under a dataset root::
+
+    meta/info.json            features {dtype, shape, names}, fps, totals, path templates
+    meta/episodes.jsonl       {"episode_index", "tasks": [str], "length", ...extra}
+    meta/tasks.jsonl          {"task_index", "task"}
+    meta/stats.json           per feature: mean, std (ddof=1), min, max, q01, q99, count, constant
+    meta/episodes_stats.jsonl {"episode_index", "stats": {feature: {min, max, mean, std, count}}}
+    data/chunk-XXX/episode_XXXXXX.parquet
+    videos/chunk-XXX/<video_key>/episode_XXXXXX.mp4   (H.264)
+
+Low-dimensional features are parquet columns: vectors as (fixed-size) lists, scalars as plain columns.
+Dtypes are kept exactly as written (our collector writes float32 states/actions; the RoboCasa
+converter writes float64), so a write/read round trip is bit-identical.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dem_jax.data.errors import DatasetError
+from dem_jax.data.video import decode_video
+
+CODEBASE_VERSION = "v2.1"
+CHUNKS_SIZE = 1000
+DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+_NUMPY_DTYPES = {"float32": np.float32, "float64": np.float64, "int64": np.int64,
+                 "int32": np.int32, "bool": np.bool_, "uint8": np.uint8}
+
+
+def episode_path(root: Path, info: dict, episode_index: int, video_key: str | None = None) -> Path:
+    """Parquet file (video_key None) or mp4 file of an episode, from info.json's path templates."""
+    chunk = episode_index // int(info.get("chunks_size", CHUNKS_SIZE))
+    if video_key is None:
+        return Path(root) / info["data_path"].format(episode_chunk=chunk, episode_index=episode_index)
+    return Path(root) / info.get("video_path", VIDEO_PATH).format(
+        episode_chunk=chunk, video_key=video_key, episode_index=episode_index)
+
+
+def read_json(path: Path) -> dict:
+    """Read a JSON file, raising DatasetError if missing or malformed."""
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(path, f"invalid JSON: {e}") from e
+
+
+def read_jsonl(path: Path, required: tuple[str, ...] = ()) -> list[dict]:
+    """Read a JSON-lines file; every line must be an object holding the ``required`` keys."""
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise DatasetError(path, f"line {n}: invalid JSON: {e}") from e
+        for key in required:
+            if key not in row:
+                raise DatasetError(path, f"line {n}: key missing", field=key)
+        rows.append(row)
+    return rows
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file + fsync + rename (never half-written)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def column_to_numpy(table: pa.Table, name: str, path: Path) -> np.ndarray:
+    """A parquet column as numpy: scalars -> [T], (fixed-size) lists of length D -> [T, D]."""
+    if name not in table.column_names:
+        raise DatasetError(path, "column missing", field=name)
+    col = table.column(name).combine_chunks()
+    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or \
+            pa.types.is_large_list(col.type):
+        if col.null_count:
+            raise DatasetError(path, "null rows", field=name)
+        lengths = np.asarray(col.value_lengths()) if not pa.types.is_fixed_size_list(col.type) \
+            else np.full(len(col), col.type.list_size)
+        if len(col) and (lengths != lengths[0]).any():
+            raise DatasetError(path, f"rows have different lengths {sorted(set(lengths.tolist()))}",
+                               field=name)
+        width = int(lengths[0]) if len(col) else 0
+        values = col.flatten().to_numpy(zero_copy_only=False)
+        return values.reshape(len(col), width)
+    return col.to_numpy(zero_copy_only=False)
+
+
+class LeRobotDataset:
+    """Reader of one LeRobot v2.1 dataset directory.
+
+    Attributes:
+        root: dataset directory. info: meta/info.json. fps: frames/s.
+        tasks: {task_index: instruction}. episodes: list of episodes.jsonl rows (sorted by index).
+        video_keys: feature names of dtype "video".
+    Raises DatasetError (naming file and field) for missing / inconsistent metadata or an empty
+    dataset.
+    """
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(self.root, "dataset directory is missing")
+        self.info = read_json(self.root / "meta" / "info.json")
+        for key in ("features", "fps", "data_path"):
+            if key not in self.info:
+                raise DatasetError(self.root / "meta/info.json", "key missing", field=key)
+        self.features: dict = self.info["features"]
+        self.fps = float(self.info["fps"])
+        tasks_path = self.root / "meta" / "tasks.jsonl"
+        self.tasks = {int(r["task_index"]): str(r["task"])
+                      for r in read_jsonl(tasks_path, ("task_index", "task"))}
+        ep_path = self.root / "meta" / "episodes.jsonl"
+        self.episodes = sorted(read_jsonl(ep_path, ("episode_index", "length")),
+                               key=lambda r: int(r["episode_index"]))
+        if not self.episodes:
+            raise DatasetError(ep_path, "empty dataset: no episodes")
+        if any(int(r["length"]) <= 0 for r in self.episodes):
+            raise DatasetError(ep_path, "episode with length <= 0", field="length")
+        self.video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
+        self._check_feature(STATE_KEY)
+        self._check_feature(ACTION_KEY)
+
+    def _check_feature(self, key: str) -> None:
+        if key not in self.features:
+            raise DatasetError(self.root / "meta/info.json", "feature missing", field=key)
+
+    # ---- paths -----------------------------------------------------------------------------
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def num_frames(self) -> int:
+        return sum(int(r["length"]) for r in self.episodes)
+
+    def episode_index(self, i: int) -> int:
+        """The episode_index of the i-th episode (0 <= i < num_episodes)."""
+        return int(self.episodes[i]["episode_index"])
+
+    def data_path(self, episode_index: int) -> Path:
+        return episode_path(self.root, self.info, episode_index)
+
+    def video_path(self, episode_index: int, video_key: str) -> Path:
+        return episode_path(self.root, self.info, episode_index, video_key)
+
+    def camera_key(self, camera: str) -> str:
+        """Video feature of ``camera``: a feature name or "<name>" for "observation.images.<name>"."""
+        for key in (camera, f"observation.images.{camera}"):
+            if key in self.video_keys:
+                return key
+        raise DatasetError(self.root / "meta/info.json", f"unknown camera (video features: "
+                           f"{self.video_keys})", field=camera)
+
+    def check_files(self) -> None:
+        """Raise DatasetError for the first missing parquet or video file of any episode."""
+        for row in self.episodes:
+            e = int(row["episode_index"])
+            if not self.data_path(e).is_file():
+                raise DatasetError(self.data_path(e), "episode parquet file is missing")
+            for key in self.video_keys:
+                if not self.video_path(e, key).is_file():
+                    raise DatasetError(self.video_path(e, key), "episode video file is missing",
+                                       field=key)
+
+    # ---- reading -----------------------------------------------------------------------------
+    def _expect(self, key: str, arr: np.ndarray, path: Path, length: int) -> np.ndarray:
+        feat = self.features[key]
+        shape = tuple(int(s) for s in feat.get("shape", [1]))
+        want = _NUMPY_DTYPES.get(feat.get("dtype"))
+        if want is None:
+            raise DatasetError(self.root / "meta/info.json", f"unsupported dtype {feat.get('dtype')!r}",
+                               field=key)
+        if arr.ndim == 1 and shape == (1,):
+            arr = arr[:, None]
+        if arr.shape[1:] != shape:
+            raise DatasetError(path, f"shape {list(arr.shape[1:])} disagrees with info.json "
+                               f"shape {list(shape)}", field=key)
+        if arr.dtype != want:
+            raise DatasetError(path, f"dtype {arr.dtype} disagrees with info.json dtype "
+                               f"{feat['dtype']}", field=key)
+        if arr.shape[0] != length:
+            raise DatasetError(path, f"{arr.shape[0]} rows but episodes.jsonl length is {length}",
+                               field=key)
+        if np.issubdtype(arr.dtype, np.floating):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                row, col = np.argwhere(bad)[0]
+                kind = "NaN" if np.isnan(arr[row, col]) else "inf"
+                raise DatasetError(path, f"{kind} at row {row}, dim {col}", field=key)
+        return arr
+
+    def read_lowdim(self, i: int, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Validated low-dimensional columns of the i-th episode.
+
+        Returns {"observation.state": [T, Ds], "action": [T, Da], "task_index": int64 [T], ...}
+        with the dtypes of info.json (vectors 2-D, scalars 1-D); ``keys`` adds other features.
+        Raises DatasetError for a missing file / column, a shape or dtype that disagrees with
+        info.json, NaN/inf, a row count that disagrees with episodes.jsonl, an unknown task index.
+        """
+        row = self.episodes[i]
+        e, length = int(row["episode_index"]), int(row["length"])
+        path = self.data_path(e)
+        if not path.is_file():
+            raise DatasetError(path, "episode parquet file is missing")
+        wanted = [STATE_KEY, ACTION_KEY] + [k for k in (keys or ()) if k not in (STATE_KEY, ACTION_KEY)]
+        for k in wanted:
+            self._check_feature(k)
+        columns = wanted + (["task_index"] if "task_index" not in wanted else [])
+        try:
+            names = set(pq.read_schema(path).names)
+            table = pq.read_table(path, columns=[c for c in columns if c in names])
+        except pa.ArrowException as e_:
+            raise DatasetError(path, f"cannot read parquet: {e_}") from e_
+        out = {k: self._expect(k, column_to_numpy(table, k, path), path, length) for k in wanted}
+        task = column_to_numpy(table, "task_index", path).astype(np.int64)
+        unknown = sorted(set(np.unique(task).tolist()) - set(self.tasks))
+        if unknown:
+            raise DatasetError(path, f"unknown task index {unknown[0]} (tasks.jsonl has "
+                               f"{len(self.tasks)} tasks)", field="task_index")
+        out["task_index"] = task
+        for k in wanted:
+            if out[k].shape[1:] == (1,) and k not in (STATE_KEY, ACTION_KEY):
+                out[k] = out[k][:, 0]
+        return out
+
+    def read_video(self, i: int, video_key: str, size: int | None = None,
+                   threads: int = 1) -> np.ndarray:
+        """Decoded frames uint8 [T, S, S, 3] of the i-th episode's ``video_key`` (resized to ``size``)."""
+        if video_key not in self.video_keys:
+            raise DatasetError(self.root / "meta/info.json", "no such video feature", field=video_key)
+        row = self.episodes[i]
+        e, length = int(row["episode_index"]), int(row["length"])
+        path = self.video_path(e, video_key)
+        frames = decode_video(path, size=size, threads=threads)
+        if frames.shape[0] != length:
+            raise DatasetError(path, f"{frames.shape[0]} video frames but episodes.jsonl length "
+                               f"is {length}", field=video_key)
+        if size is None:
+            shape = list(self.features[video_key].get("shape", []))
+            names = self.features[video_key].get("names") or ["height", "width", "channel"]
+            hwc = [shape[names.index(n)] for n in ("height", "width", "channel")] if len(shape) == 3 \
+                else shape
+            if list(frames.shape[1:]) != [int(s) for s in hwc]:
+                raise DatasetError(path, f"frame shape {list(frames.shape[1:])} disagrees with "
+                                   f"info.json shape {hwc}", field=video_key)
+        return frames
+
+    def validate(self, videos: bool = False) -> None:
+        """Check every episode (files, columns, finiteness; decoded videos when ``videos``)."""
+        self.check_files()
+        for i in range(self.num_episodes):
+            self.read_lowdim(i)
+            if videos:
+                for key in self.video_keys:
+                    self.read_video(i, key)
+
+    def stats(self) -> dict | None:
+        """meta/stats.json as {feature: {stat: np.ndarray}} or None if absent."""
+        path = self.root / "meta" / "stats.json"
+        if not path.is_file():
+            return None
+        return {k: {s: np.asarray(v) for s, v in d.items()} for k, d in read_json(path).items()}

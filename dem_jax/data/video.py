@@ -1,0 +1,125 @@
+"""MP4 (H.264, yuv420p) encode/decode of uint8 RGB frame stacks with PyAV.
+
+Frames are ``uint8 [T, H, W, 3]`` RGB. H and W must be even (yuv420p). Encoding uses libx264 with a
+constant rate factor (``crf``; lower = better) and no B-frames, so frame ``i`` of the file is frame ``i`` of the input.
+"""
+from __future__ import annotations
+
+import os
+from fractions import Fraction
+
+import av
+import numpy as np
+from av.video.reformatter import Interpolation
+
+
+from dem_jax.data.errors import DatasetError
+
+DEFAULT_CRF = 10
+PIX_FMTS = ("yuv420p", "yuv444p")
+_TO_YUV = Interpolation.AREA | Interpolation.ACCURATE_RND | Interpolation.FULL_CHR_H_INP
+# yuv -> rgb: the fastest conversion that keeps the PSNR of the accurate one (measured).
+_TO_RGB = {"yuv420p": Interpolation.FAST_BILINEAR}
+_TO_RGB_DEFAULT = Interpolation.BILINEAR | Interpolation.FULL_CHR_H_INT
+
+
+class VideoEncoder:
+    """Streaming H.264 MP4 writer: ``enc = VideoEncoder(path, h, w); enc.write(frame); enc.close()``.
+
+    Frames are uint8 [H, W, 3] RGB; ``pix_fmt`` is "yuv420p" (the LeRobot / Kitchen-Demos default)
+    or "yuv444p" (no chroma subsampling: higher fidelity on small, saturated renders).
+    """
+
+    def __init__(self, path: str | os.PathLike, height: int, width: int, fps: float = 20.0,
+                 crf: int = DEFAULT_CRF, preset: str = "veryfast", pix_fmt: str = "yuv420p"):
+        if pix_fmt not in PIX_FMTS:
+            raise ValueError(f"VideoEncoder: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
+        if height % 2 or width % 2:
+            raise ValueError(f"VideoEncoder: H and W must be even, got {height}x{width}")
+        self.shape, self.pix_fmt, self.count = (height, width, 3), pix_fmt, 0
+        rate = Fraction(fps).limit_denominator(1000)
+        self._container = av.open(str(path), mode="w", format="mp4")
+        self._stream = self._container.add_stream("libx264", rate=rate)
+        self._stream.width, self._stream.height, self._stream.pix_fmt = width, height, pix_fmt
+        self._stream.options = {"crf": str(crf), "preset": preset, "bf": "0", "g": "30"}
+        self._stream.codec_context.time_base = Fraction(1, 1) / rate
+
+    def write(self, frame: np.ndarray) -> None:
+        """Append one uint8 [H, W, 3] RGB frame."""
+        if frame.dtype != np.uint8 or frame.shape != self.shape:
+            raise ValueError(f"VideoEncoder: frame must be uint8 {list(self.shape)}, got "
+                             f"{frame.dtype} {list(frame.shape)}")
+        vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24").reformat(
+            format=self.pix_fmt, interpolation=_TO_YUV)
+        vf.pts = self.count
+        self.count += 1
+        for packet in self._stream.encode(vf):
+            self._container.mux(packet)
+
+    def close(self) -> None:
+        """Flush the encoder and close the file (idempotent)."""
+        if self._container is None:
+            return
+        if self.count:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        self._container.close()
+        self._container = None
+
+
+def encode_video(path: str | os.PathLike, frames: np.ndarray, fps: float = 20.0,
+                 crf: int = DEFAULT_CRF, preset: str = "veryfast", pix_fmt: str = "yuv420p") -> None:
+    """Write ``frames`` (uint8 [T,H,W,3] RGB) to ``path`` as H.264 MP4 at ``fps`` (see VideoEncoder)."""
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or not len(frames):
+        raise ValueError(f"encode_video: frames must be uint8 [T>0,H,W,3], got {frames.dtype} "
+                         f"{frames.shape}")
+    enc = VideoEncoder(path, frames.shape[1], frames.shape[2], fps, crf, preset, pix_fmt)
+    try:
+        for f in frames:
+            enc.write(f)
+    finally:
+        enc.close()
+
+
+def decode_video(path: str | os.PathLike, size: int | None = None, threads: int = 0) -> np.ndarray:
+    """Decode every frame of ``path`` to uint8 [T, H, W, 3] RGB.
+
+    Args:
+        size: if given and different from the stored resolution, frames are resized to size x size by
+            libswscale (area interpolation when shrinking, bicubic when enlarging).
+        threads: libavcodec decoder threads (0: let FFmpeg choose, 1: single thread).
+    Raises:
+        DatasetError: the file is missing or cannot be decoded.
+    """
+    path = str(path)
+    if not os.path.isfile(path):
+        raise DatasetError(path, "video file is missing")
+    try:
+        with av.open(path) as container:
+            stream = container.streams.video[0]
+            if threads != 1:
+                stream.thread_type = "AUTO"
+            if threads > 1:
+                stream.thread_count = threads
+            out = []
+            for frame in container.decode(stream):
+                if size is not None and (frame.width != size or frame.height != size):
+                    interp = Interpolation.AREA if size < frame.width else Interpolation.BICUBIC
+                    out.append(frame.to_ndarray(width=size, height=size, format="rgb24",
+                                                interpolation=interp | Interpolation.ACCURATE_RND))
+                else:
+                    out.append(frame.to_ndarray(format="rgb24", interpolation=_TO_RGB.get(
+                        frame.format.name, _TO_RGB_DEFAULT)))
+    except (av.error.FFmpegError, IndexError) as e:
+        raise DatasetError(path, f"cannot decode video: {e}") from e
+    if not out:
+        raise DatasetError(path, "video has no frames")
+    return np.stack(out)
+
+
+def video_info(height: int, width: int, fps: float, pix_fmt: str = "yuv420p") -> dict:
+    """The LeRobot v2.1 ``info`` block of a video feature in meta/info.json."""
+    return {"video.height": int(height), "video.width": int(width), "video.codec": "h264",
+            "video.pix_fmt": pix_fmt, "video.is_depth_map": False, "video.fps": float(fps),
+            "video.channels": 3, "has_audio": False}

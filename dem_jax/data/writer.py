@@ -1,0 +1,313 @@
+"""Crash-safe, resumable writer of the LeRobot v2.1 per-episode layout (see dem_jax.data.lerobot).
+
+Usage (independent of any simulator; every step is plain numpy)::
+
+    w = DatasetWriter("data/kitchen/OpenDrawer", kitchen_features(64))
+    rec = w.recorder()
+    for t in ...: rec.add({"observation.images.robot0_agentview_left": img0, ...,
+                           "observation.state": s, "action": a, "next.reward": r, "next.done": d})
+    w.commit(rec, task="open the left drawer", extra={"task_name": "OpenDrawer"})  # or rec.discard()
+    w.finalize()   # meta/stats.json over all frames
+
+Videos are encoded while recording (bounded memory) into ``<root>/.tmp``. ``commit`` renames the
+finished parquet/mp4 files into place, then appends the episode to meta/episodes.jsonl (the commit
+point, fsync'd). Re-opening a directory resumes it: a torn last jsonl line, and files or stats of
+episodes that never reached episodes.jsonl, are removed, so a crash never leaves a corrupt or
+duplicated episode.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dem_jax.data import stats as stats_lib
+from dem_jax.data.errors import DatasetError
+from dem_jax.data.kitchen_demos import (ACTION_NAMES, DEFAULT_CAMERAS, EMBODIMENT, STATE_NAMES,
+                                        default_modality, video_key)
+from dem_jax.data.lerobot import (ACTION_KEY, CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, STATE_KEY,
+                                  VIDEO_PATH, atomic_write_text, episode_path, read_json)
+from dem_jax.data.video import DEFAULT_CRF, VideoEncoder, video_info
+
+_PA = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
+_AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index",
+         "annotation.human.task_description", "annotation.human.task_name")
+
+
+def kitchen_features(resolution: int, cameras=DEFAULT_CAMERAS, fps: float = 20.0,
+                     dtype: str = "float32", pix_fmt: str = "yuv420p") -> dict:
+    """info.json features of a kitchen dataset: cameras [S,S,3] video, 16-D state, 12-D action."""
+    def scalar(dt):
+        return {"dtype": dt, "shape": [1], "names": None}
+    feats = {video_key(c): {"dtype": "video", "shape": [resolution, resolution, 3],
+                            "names": ["height", "width", "channel"],
+                            "info": video_info(resolution, resolution, fps, pix_fmt)}
+             for c in cameras}
+    feats[STATE_KEY] = {"dtype": dtype, "shape": [16], "names": STATE_NAMES}
+    feats[ACTION_KEY] = {"dtype": dtype, "shape": [12], "names": ACTION_NAMES}
+    feats.update({"timestamp": scalar("float32"), "frame_index": scalar("int64"),
+                  "episode_index": scalar("int64"), "index": scalar("int64"),
+                  "task_index": scalar("int64"), "next.reward": scalar("float32"),
+                  "next.done": scalar("bool"),
+                  "annotation.human.task_description": scalar("int64"),
+                  "annotation.human.task_name": scalar("int64")})
+    return feats
+
+
+def _append_line(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _repair_jsonl(path: Path) -> list[dict]:
+    """Rows of a jsonl file, truncating a torn (crash-interrupted) last line in place."""
+    if not path.is_file():
+        path.touch()
+        return []
+    text = path.read_text()
+    lines = text.split("\n")
+    rows, good = [], 0
+    for line in lines:
+        if not line.strip():
+            good += len(line) + 1
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+        good += len(line) + 1
+    if good < len(text):
+        with open(path, "r+") as f:
+            f.truncate(good)
+    return rows
+
+
+class EpisodeRecorder:
+    """Accumulates one episode step by step; videos stream into temporary files."""
+
+    def __init__(self, writer: "DatasetWriter"):
+        self._w = writer
+        self.tmp = writer.root / ".tmp" / uuid.uuid4().hex
+        self.tmp.mkdir(parents=True)
+        f = writer.features
+        self._enc = {k: VideoEncoder(self.tmp / f"{i}.mp4", f[k]["shape"][0], f[k]["shape"][1],
+                                     writer.fps, writer.crf, pix_fmt=f[k]["info"]["video.pix_fmt"])
+                     for i, k in enumerate(writer.video_keys)}
+        self._cols: dict[str, list] = {k: [] for k in writer.lowdim_keys}
+        self.image_stats: dict[str, list[np.ndarray]] = {k: [] for k in writer.video_keys}
+        self.length = 0
+
+    def __len__(self) -> int:
+        return self.length
+
+    def add(self, step: dict[str, np.ndarray]) -> None:
+        """Record one control step: every video key (uint8 [H,W,3]), state, action (+ optional
+        next.reward / next.done, default 0 / False). Raises ValueError on a missing key or shape."""
+        for k, enc in self._enc.items():
+            if k not in step:
+                raise ValueError(f"EpisodeRecorder.add: missing video '{k}'")
+            frame = np.asarray(step[k])
+            enc.write(frame)
+            if self.length % 10 == 0:
+                self.image_stats[k].append(frame[::4, ::4])
+        for k in self._cols:
+            feat = self._w.features[k]
+            if k in step:
+                v = np.asarray(step[k], dtype=feat["dtype"]).reshape(-1)
+            elif k in ("next.reward", "next.done"):
+                v = np.zeros(1, dtype=feat["dtype"])
+            else:
+                raise ValueError(f"EpisodeRecorder.add: missing feature '{k}'")
+            if v.shape != (int(np.prod(feat["shape"])),):
+                raise ValueError(f"EpisodeRecorder.add: '{k}' has {v.size} values, features say "
+                                 f"shape {feat['shape']}")
+            self._cols[k].append(v)
+        self.length += 1
+
+    def close_videos(self) -> dict[str, Path]:
+        for enc in self._enc.values():
+            enc.close()
+        return {k: self.tmp / f"{i}.mp4" for i, k in enumerate(self._enc)}
+
+    def columns(self) -> dict[str, np.ndarray]:
+        return {k: np.stack(v) for k, v in self._cols.items()}
+
+    def discard(self) -> None:
+        """Drop the episode and its temporary files."""
+        self.close_videos()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+class DatasetWriter:
+    """Create or resume a LeRobot v2.1 dataset at ``root`` (see module doc).
+
+    Args:
+        features: info.json features (e.g. ``kitchen_features(64)``); on resume must equal the
+            stored ones (else DatasetError); may be None to resume with the stored ones.
+        kitchen: also write meta/modality.json + meta/embodiment.json (Kitchen-Demos layout).
+    """
+
+    def __init__(self, root: str | os.PathLike, features: dict | None = None, fps: float = 20.0,
+                 robot_type: str = "PandaOmron", crf: int = DEFAULT_CRF, kitchen: bool = True):
+        self.root, self.crf = Path(root), crf
+        meta = self.root / "meta"
+        if (meta / "info.json").is_file():
+            self.info = read_json(meta / "info.json")
+            if features is not None and json.loads(json.dumps(features)) != self.info["features"]:
+                raise DatasetError(meta / "info.json", "existing dataset has different features; "
+                                   "use another output directory", field="features")
+        else:
+            if features is None:
+                raise ValueError(f"DatasetWriter: {root} is not a dataset yet; pass features")
+            self.info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type,
+                         "total_episodes": 0, "total_frames": 0, "total_tasks": 0,
+                         "total_videos": 0, "total_chunks": 0, "chunks_size": CHUNKS_SIZE,
+                         "fps": fps, "splits": {}, "data_path": DATA_PATH,
+                         "video_path": VIDEO_PATH, "features": features}
+            meta.mkdir(parents=True, exist_ok=True)
+            if kitchen:
+                cams = [k.removeprefix("observation.images.") for k, f in features.items()
+                        if f["dtype"] == "video"]
+                atomic_write_text(meta / "modality.json", json.dumps(default_modality(cams), indent=2))
+                atomic_write_text(meta / "embodiment.json", json.dumps(EMBODIMENT, indent=2))
+        self.features, self.fps = self.info["features"], float(self.info["fps"])
+        self.video_keys = [k for k, f in self.features.items() if f["dtype"] == "video"]
+        self.lowdim_keys = [k for k, f in self.features.items()
+                            if f["dtype"] != "video" and k not in _AUTO]
+        self._recover()
+
+    def _recover(self) -> None:
+        meta = self.root / "meta"
+        shutil.rmtree(self.root / ".tmp", ignore_errors=True)
+        self.episodes = _repair_jsonl(meta / "episodes.jsonl")
+        self.tasks = {r["task"]: int(r["task_index"]) for r in _repair_jsonl(meta / "tasks.jsonl")}
+        n = len(self.episodes)
+        if [int(r["episode_index"]) for r in self.episodes] != list(range(n)):
+            raise DatasetError(meta / "episodes.jsonl", "episode indices are not 0..N-1",
+                               field="episode_index")
+        stats_rows = _repair_jsonl(meta / "episodes_stats.jsonl")
+        if len(stats_rows) != n:
+            kept = [r for r in stats_rows if int(r["episode_index"]) < n]
+            atomic_write_text(meta / "episodes_stats.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+        for path in list((self.root / "data").glob("chunk-*/episode_*.parquet")) + \
+                list((self.root / "videos").glob("chunk-*/*/episode_*.mp4")):
+            if int(path.stem.split("_")[1]) >= n:
+                path.unlink()
+        self.total_frames = sum(int(r["length"]) for r in self.episodes)
+        self._write_info()
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episodes)
+
+    def recorder(self) -> EpisodeRecorder:
+        return EpisodeRecorder(self)
+
+    def _task_index(self, text: str) -> int:
+        if text not in self.tasks:
+            self.tasks[text] = len(self.tasks)
+            _append_line(self.root / "meta" / "tasks.jsonl",
+                         {"task_index": self.tasks[text], "task": text})
+        return self.tasks[text]
+
+    def commit(self, rec: EpisodeRecorder, task: str, extra: dict | None = None) -> int:
+        """Write the recorded episode with instruction ``task``; returns its episode_index.
+
+        ``extra`` (json-able) is stored in its episodes.jsonl row; ``extra["task_name"]`` also fills
+        the annotation.human.task_name column. Raises ValueError for an empty episode or NaN/inf.
+        """
+        if rec.length == 0:
+            rec.discard()
+            raise ValueError("DatasetWriter.commit: empty episode")
+        cols = rec.columns()
+        for k, v in cols.items():
+            if np.issubdtype(v.dtype, np.floating) and not np.isfinite(v).all():
+                rec.discard()
+                raise ValueError(f"DatasetWriter.commit: '{k}' has NaN/inf values")
+        e, t = self.num_episodes, rec.length
+        row = {"episode_index": e, "tasks": [task], "length": t, **(extra or {})}
+        try:
+            json.dumps(row)
+        except TypeError as err:
+            rec.discard()
+            raise ValueError(f"DatasetWriter.commit: extra is not JSON-serialisable: {err}") from err
+        task_idx = self._task_index(task)
+        name_idx = self._task_index(str(extra["task_name"])) if extra and "task_name" in extra \
+            else task_idx
+        arrays = {"timestamp": np.arange(t, dtype=np.float32) / np.float32(self.fps),
+                  "frame_index": np.arange(t), "episode_index": np.full(t, e),
+                  "index": self.total_frames + np.arange(t), "task_index": np.full(t, task_idx),
+                  "annotation.human.task_description": np.full(t, task_idx),
+                  "annotation.human.task_name": np.full(t, name_idx)}
+        fields = {}
+        for k, f in self.features.items():
+            if f["dtype"] == "video":
+                continue
+            v = cols[k] if k in cols else arrays[k]
+            v = np.asarray(v, dtype=f["dtype"])
+            if list(f["shape"]) == [1]:
+                fields[k] = pa.array(v.reshape(t), type=_PA[f["dtype"]])
+            else:
+                fields[k] = pa.FixedSizeListArray.from_arrays(
+                    pa.array(v.reshape(-1), type=_PA[f["dtype"]]), int(f["shape"][0]))
+        tmp_parquet = rec.tmp / "data.parquet"
+        pq.write_table(pa.table(fields), tmp_parquet)
+        videos = rec.close_videos()
+        for k, src in videos.items():
+            dst = episode_path(self.root, self.info, e, k)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
+        dst = episode_path(self.root, self.info, e)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp_parquet, dst)
+        ep_stats = {k: stats_lib.episode_stats(cols[k]) for k in (STATE_KEY, ACTION_KEY) if k in cols}
+        for k, frames in rec.image_stats.items():
+            ep_stats[k] = stats_lib.image_stats(np.stack(frames))
+        shutil.rmtree(rec.tmp, ignore_errors=True)
+        meta = self.root / "meta"
+        _append_line(meta / "episodes_stats.jsonl", {"episode_index": e, "stats": ep_stats})
+        _append_line(meta / "episodes.jsonl", row)
+        self.episodes.append(row)
+        self.total_frames += t
+        self._write_info()
+        return e
+
+    def add_episode(self, frames: dict[str, np.ndarray], task: str, extra: dict | None = None) -> int:
+        """Write a whole episode given as {key: [T, ...]} arrays (video keys uint8 [T,H,W,3])."""
+        lengths = {len(np.asarray(v)) for v in frames.values()}
+        if len(lengths) != 1:
+            raise ValueError(f"DatasetWriter.add_episode: keys have different lengths {lengths}")
+        rec = self.recorder()
+        try:
+            for i in range(lengths.pop()):
+                rec.add({k: v[i] for k, v in frames.items()})
+        except Exception:
+            rec.discard()
+            raise
+        return self.commit(rec, task, extra)
+
+    def _write_info(self) -> None:
+        n = self.num_episodes
+        self.info.update(total_episodes=n, total_frames=self.total_frames, total_tasks=len(self.tasks),
+                         total_videos=n * len(self.video_keys),
+                         total_chunks=(n + CHUNKS_SIZE - 1) // CHUNKS_SIZE,
+                         splits={"train": f"0:{n}"} if n else {})
+        atomic_write_text(self.root / "meta" / "info.json", json.dumps(self.info, indent=2))
+
+    def finalize(self) -> dict:
+        """Compute meta/stats.json over all frames of all episodes (validating them); returns it."""
+        from dem_jax.data.kitchen_demos import open_dataset
+        tmp = self.root / ".tmp"
+        if tmp.is_dir() and not any(tmp.iterdir()):
+            tmp.rmdir()
+        stats = stats_lib.dataset_stats(open_dataset(self.root))
+        stats_lib.write_stats(self.root, stats)
+        return stats
