@@ -91,7 +91,7 @@ def get_config(arg=None):
     c.log.jsonl = True              # <workdir>/metrics.jsonl
 
     c.eval = ml_collections.ConfigDict()
-    c.eval.evaluator = ""           # "module:factory" closed-loop evaluator ("" = none)
+    c.eval.evaluator = "dem_jax.evaluation.hook:make_training_evaluator"  # "module:factory" ("" = none)
     c.eval.every = 0                # evaluate every N steps (0 = never)
     c.eval.episodes_per_task = 10   # closed-loop episodes per task
     c.eval.num_worlds = 16          # parallel MJX worlds during evaluation

@@ -87,11 +87,13 @@ class RunLogger:
             self.jsonl.close()
 
 
-def make_eval_hook(eval_config):
+def make_eval_hook(eval_config, config=None, norm_stats=None):
     """Build the periodic closed-loop eval hook from ``config.eval``; returns None when none is configured.
 
-    ``eval_config.evaluator`` is a ``"module:function"`` path to a factory ``factory(eval_config) -> evaluator``
-    where ``evaluator(policy_params, step) -> dict[str, float]``; ``eval_config.every`` (steps) > 0 enables it.
+    ``eval_config.evaluator`` is a ``"module:function"`` path to a factory
+    ``factory(eval_config, config=config, norm_stats=norm_stats) -> evaluator`` where
+    ``evaluator(policy_params, step) -> dict[str, float]`` (the closed-loop one:
+    ``"dem_jax.evaluation.hook:make_training_evaluator"``); ``eval_config.every`` (steps) > 0 enables it.
     """
     name = eval_config.get("evaluator", "") if eval_config is not None else ""
     if not name or eval_config.get("every", 0) <= 0:
@@ -101,4 +103,4 @@ def make_eval_hook(eval_config):
     if not attr:
         raise ValueError(f"eval.evaluator={name!r} must be 'module:factory'")
     factory = getattr(importlib.import_module(module_name), attr)
-    return factory(eval_config)
+    return factory(eval_config, config=config, norm_stats=norm_stats)

@@ -115,7 +115,7 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
     counts = count_by_group(params, model.labels)
     log.write(f"[train] {jax.device_count()} devices, mesh {dict(mesh.shape)}, params per group {counts}, "
               + (f"resumed from step {start}" if latest is not None else "from scratch"))
-    evaluator = make_eval_hook(config.get("eval"))
+    evaluator = make_eval_hook(config.get("eval"), config=config, norm_stats=model.norm_stats)
     cfg_json = config_to_json_dict(config)
     pending: list[tuple[int, dict]] = []
     losses: dict[int, float] = {}

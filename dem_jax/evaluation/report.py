@@ -1,0 +1,124 @@
+"""Success tables in the paper's Table I layout (per-category columns + average), markdown and JSON.
+
+Rates are fractions in [0, 1]; standard errors are binomial, ``sqrt(p (1 - p) / n)``. A category pools the
+episodes of its evaluated tasks; the average is the mean of the per-task rates (every task weighs the same,
+as RoboCasa averages), with standard error ``sqrt(sum_i p_i (1 - p_i) / n_i) / T``. Categories without an
+evaluated task show "–".
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Mapping, Sequence
+
+
+def binomial_stderr(successes: int, n: int) -> float:
+    """Standard error of a success rate from ``successes`` of ``n`` episodes (ValueError for n < 1)."""
+    if n < 1 or not 0 <= successes <= n:
+        raise ValueError(f"need 0 <= successes <= n and n >= 1, got successes={successes}, n={n}")
+    p = successes / n
+    return math.sqrt(p * (1.0 - p) / n)
+
+
+def task_entry(task: str, category: str, success, length) -> dict:
+    """Per-task summary from per-episode ``success`` (bools) and ``length`` (control steps)."""
+    success = [bool(s) for s in success]
+    n = len(success)
+    if n == 0:
+        raise ValueError(f"task {task!r}: no episodes")
+    k = sum(success)
+    lengths = [int(x) for x in length]
+    ok = [x for x, s in zip(lengths, success) if s]
+    return {"task": task, "category": category, "successes": k, "episodes": n, "success_rate": k / n,
+            "stderr": binomial_stderr(k, n), "mean_length": sum(lengths) / n,
+            "mean_length_success": (sum(ok) / len(ok)) if ok else None}
+
+
+def category_of(task: str, categories: Mapping[str, Sequence[str]]) -> str:
+    for cat, names in categories.items():
+        if task in names:
+            return cat
+    raise ValueError(f"task {task!r} is in no category of {sorted(categories)}")
+
+
+def summarize(tasks: Mapping[str, dict], categories: Mapping[str, Sequence[str]]) -> dict:
+    """``{"categories": {cat: {...}}, "average": {...}}`` from per-task entries (:func:`task_entry`)."""
+    cats = {}
+    for cat, names in categories.items():
+        ev = [tasks[t] for t in names if t in tasks]
+        if not ev:
+            continue
+        k, n = sum(e["successes"] for e in ev), sum(e["episodes"] for e in ev)
+        cats[cat] = {"successes": k, "episodes": n, "success_rate": k / n, "stderr": binomial_stderr(k, n),
+                     "tasks": [e["task"] for e in ev]}
+    entries = list(tasks.values())
+    if not entries:
+        raise ValueError("no tasks to summarise")
+    t = len(entries)
+    rate = sum(e["success_rate"] for e in entries) / t
+    se = math.sqrt(sum(e["success_rate"] * (1 - e["success_rate"]) / e["episodes"] for e in entries)) / t
+    avg = {"success_rate": rate, "stderr": se, "tasks": t,
+           "successes": sum(e["successes"] for e in entries), "episodes": sum(e["episodes"] for e in entries)}
+    return {"categories": cats, "average": avg}
+
+
+def _cell(e: dict | None, counts: bool = True) -> str:
+    if e is None:
+        return "–"
+    s = f"{100 * e['success_rate']:.1f} ± {100 * e['stderr']:.1f}"
+    return s + (f" ({e['successes']}/{e['episodes']})" if counts else "")
+
+
+def table_markdown(results: Sequence[dict], categories: Mapping[str, Sequence[str]]) -> str:
+    """Table I: one row per evaluated policy (``results`` from :func:`dem_jax.evaluation.evaluate`),
+    one column per category plus the task average; cells are "success % ± s.e. (k/n)"."""
+    cols = list(categories)
+    head = "| Policy | " + " | ".join(cols) + " | Average |"
+    lines = [head, "|" + "---|" * (len(cols) + 2)]
+    for r in results:
+        cells = [_cell(r["categories"].get(c)) for c in cols]
+        lines.append(f"| {r['policy']} | " + " | ".join(cells) + f" | {_cell(r['average'])} |")
+    return "\n".join(lines)
+
+
+def tasks_markdown(result: dict) -> str:
+    """Per-task table: success ± s.e. (k/n), mean episode length, policy latency, control steps/s."""
+    lines = ["| Task | Category | Success % | Mean length | Policy call (ms, median) | Steps/s |",
+             "|---|---|---|---|---|---|"]
+    for name, e in result["tasks"].items():
+        lat = e.get("policy_ms_median")
+        lat_s = f"{lat:.2f}" if lat is not None else "–"
+        sps = e.get("steps_per_s")
+        sps_s = f"{sps:.1f}" if sps is not None else "–"
+        lines.append(f"| {name} | {e['category']} | {_cell(e)} | {e['mean_length']:.1f} | {lat_s} | {sps_s} |")
+    return "\n".join(lines)
+
+
+def to_markdown(result: dict, categories: Mapping[str, Sequence[str]]) -> str:
+    """Full markdown report of one evaluation: Table I row, per-task table, run settings."""
+    cfg = result.get("config", {})
+    settings = ", ".join(f"{k}={v}" for k, v in cfg.items())
+    return (f"# Closed-loop evaluation: {result['policy']}\n\n{settings}\n\n## Table I (success %)\n\n"
+            f"{table_markdown([result], categories)}\n\n## Per task\n\n{tasks_markdown(result)}\n")
+
+
+def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]]) -> dict:
+    """Write ``results.json`` and ``results.md`` into ``out_dir``; returns their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "results.json", "markdown": out / "results.md"}
+    paths["json"].write_text(json.dumps(result, indent=1, default=_json_default) + "\n")
+    paths["markdown"].write_text(to_markdown(result, categories))
+    return paths
+
+
+def _json_default(x):
+    import numpy as np
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")

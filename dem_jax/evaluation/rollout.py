@@ -1,0 +1,186 @@
+"""One compiled closed-loop rollout: physics, cameras and policy for all N worlds in one ``lax.scan``.
+
+``Rollout(env, policy, replan, max_steps, video_worlds)`` compiles (ahead of time, once per
+(env, policy, shapes)) ``run(params, state0, lang, rng)``: an outer ``lax.scan`` over
+``ceil(max_steps / replan)`` policy calls; each call predicts a chunk ``[N, H, 12]`` and an inner
+``lax.scan`` executes its first ``replan`` actions (H = 1 policies: every step). Episodes end at the
+env's ``done`` (success or the env horizon) or after ``max_steps`` control steps; finished worlds keep
+stepping (the batch shape is fixed) but their outcome is frozen at their first ``done``. Once every world
+is done the remaining chunks are skipped with ``lax.cond``.
+
+Rendering: image-reading policies get frames rendered on the last step of each chunk (the only frames
+they see); with ``video_worlds > 0`` every step is rendered and the first ``video_worlds`` worlds' frames
+are returned. Policy latency inside the loop is measured with ordered host callbacks around the policy
+call (``time_policy=True``). Call c draws its noise key by ``rng, key = split(rng)`` (c + 1 times from the
+rollout's ``rng``), the key chain of ``envs.expert_eval``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import io_callback
+
+from dem_jax.evaluation.policies import PolicyFn
+
+
+class _Clock:
+    """Host-side timestamps written by ordered io_callbacks (seconds, perf_counter)."""
+
+    def __init__(self):
+        self.starts: list[float] = []
+        self.ends: list[float] = []
+
+    def reset(self):
+        self.starts.clear()
+        self.ends.clear()
+
+    def start(self, x):
+        self.starts.append(time.perf_counter())
+        return np.zeros((), np.float32)
+
+    def end(self, x):
+        self.ends.append(time.perf_counter())
+        return np.zeros((), np.float32)
+
+    def latencies_ms(self) -> np.ndarray:
+        n = min(len(self.starts), len(self.ends))
+        return 1e3 * (np.asarray(self.ends[:n]) - np.asarray(self.starts[:n]))
+
+
+class Rollout:
+    """Compiled batched rollout of ``policy`` in ``env`` (see module docstring).
+
+    Args:
+      env: a ``envs.KitchenEnv`` (N = ``env.num_worlds`` worlds, ``env.horizon`` control steps).
+      policy: a :class:`PolicyFn`.
+      replan: actions executed per policy call (validated against the chunk; H = 1 -> 1).
+      max_steps: control steps per episode (default and maximum: ``env.horizon``).
+      video_worlds: number of leading worlds whose frames are returned (0: none).
+      time_policy: measure policy-call latency with host callbacks.
+    """
+
+    def __init__(self, env, policy: PolicyFn, replan: int | None = None, max_steps: int | None = None,
+                 video_worlds: int = 0, time_policy: bool = True):
+        horizon = int(env.horizon)
+        self.max_steps = horizon if max_steps is None else int(max_steps)
+        if not 1 <= self.max_steps <= horizon:
+            raise ValueError(f"max_steps={max_steps} must be in [1, env.horizon={horizon}]")
+        if not 0 <= video_worlds <= env.num_worlds:
+            raise ValueError(f"video_worlds={video_worlds} must be in [0, num_worlds={env.num_worlds}]")
+        if policy.needs_images and not env.render_enabled:
+            raise ValueError(f"policy {policy.name!r} reads images but the env was made with render=False")
+        if video_worlds and not env.render_enabled:
+            raise ValueError("videos need an env made with render=True")
+        self.env, self.policy = env, policy
+        self.replan = policy.replan_steps(replan)
+        self.num_chunks = math.ceil(self.max_steps / self.replan)
+        self.video_worlds = int(video_worlds)
+        self.time_policy = time_policy
+        self.clock = _Clock()
+        self._jit = jax.jit(self._run)
+        self._compiled = None
+        self.compile_s = 0.0
+
+    # ------------------------------------------------------------------ traced pieces
+    def _call_policy(self, params, state, lang, key):
+        if not self.time_policy:
+            return self.policy.act(params, state, lang, key)
+        f32 = jax.ShapeDtypeStruct((), jnp.float32)
+        tok = io_callback(self.clock.start, f32, state.obs["state"][0, 0], ordered=True)
+        obs, tok = jax.lax.optimization_barrier((state.obs, tok))
+        acts = self.policy.act(params, state.replace(obs=obs), lang, key)
+        acts = jax.lax.optimization_barrier(acts)
+        tok2 = io_callback(self.clock.end, f32, acts[0, 0, 0], ordered=True)
+        acts, _ = jax.lax.optimization_barrier((acts, tok2))
+        return acts
+
+    def _env_step(self, carry, action, render: bool):
+        state, done, succ, length, t = carry
+        env = self.env
+        state = env.step(state, action) if render else env.step_physics(state, action)
+        t = t + 1
+        now_done = state.done | (t >= self.max_steps)
+        first = now_done & ~done
+        length = jnp.where(first, t, length)
+        succ = succ | (first & state.metrics["success"])
+        carry = (state, done | now_done, succ, length, t)
+        frame = state.obs["images"][:self.video_worlds] if self.video_worlds else None
+        return carry, frame
+
+    def _chunk(self, params, lang, carry, key):
+        acts = self._call_policy(params, carry[0], lang, key)[:, :self.replan]
+        acts = jnp.swapaxes(acts, 0, 1).astype(jnp.float32)  # [replan, N, 12]
+        if self.video_worlds or not self.policy.needs_images:
+            render = bool(self.video_worlds)
+            return jax.lax.scan(lambda c, a: self._env_step(c, a, render), carry, acts)
+        # Image policies see only the frame after the chunk's last step: render just that one.
+        frames = None
+        if self.replan > 1:
+            carry, frames = jax.lax.scan(lambda c, a: self._env_step(c, a, False), carry, acts[:-1])
+        carry, _ = self._env_step(carry, acts[-1], True)
+        return carry, frames
+
+    def _run(self, params, state0, lang, rng):
+        n = self.env.num_worlds
+        zeros_i = jnp.zeros((n,), jnp.int32)
+        carry0 = (state0, jnp.zeros((n,), bool), jnp.zeros((n,), bool), zeros_i, jnp.int32(0))
+        if self.video_worlds:
+            img = state0.obs["images"][:self.video_worlds]
+            frame_shape = jax.ShapeDtypeStruct((self.replan,) + img.shape, img.dtype)
+
+        def body(c, _):
+            carry, executed, rng = c
+            rng, key = jax.random.split(rng)  # the key chain of envs.expert_eval (same noise, same seeds)
+
+            def run(carry):
+                carry, frames = self._chunk(params, lang, carry, key)
+                return carry, frames, jnp.int32(1)
+
+            def skip(carry):
+                frames = jnp.zeros(frame_shape.shape, frame_shape.dtype) if self.video_worlds else None
+                return carry, frames, jnp.int32(0)
+
+            carry, frames, did = jax.lax.cond(jnp.all(carry[1]), skip, run, carry)
+            return (carry, executed + did, rng), frames
+
+        (carry, executed, _), frames = jax.lax.scan(body, (carry0, jnp.int32(0), rng), None,
+                                                    length=self.num_chunks)
+        state, done, succ, length, _ = carry
+        out = {"success": succ, "length": jnp.where(done, length, self.max_steps),
+               "seed": state0.info["seed"], "executed_chunks": executed}
+        if self.video_worlds:
+            frames = frames.reshape((-1,) + frames.shape[2:])  # [num_chunks * replan, k, 2, S, S, 3]
+            out["frames"] = jnp.concatenate([img[None], frames], axis=0)
+        return out
+
+    # ------------------------------------------------------------------ host API
+    def compile(self, params, state0, lang, rng) -> float:
+        """AOT-compile for these argument shapes (once); returns the compile time (s)."""
+        if self._compiled is None:
+            t0 = time.perf_counter()
+            self._compiled = self._jit.lower(params, state0, lang, rng).compile()
+            self.compile_s = time.perf_counter() - t0
+        return self.compile_s
+
+    def __call__(self, params, state0, lang: dict, rng) -> dict[str, Any]:
+        """Run one batch of N episodes from ``state0`` (``env.reset``). Returns host numpy arrays:
+        ``success`` bool [N], ``length`` int [N] (control steps), ``seed`` int [N], ``frames`` uint8
+        [T+1, k, 2, S, S, 3] (with videos), plus ``policy_ms`` (latencies of the policy calls, ms),
+        ``wall_s`` (execution, compile excluded) and ``world_steps`` (N x executed control steps)."""
+        self.compile(params, state0, lang, rng)
+        self.clock.reset()
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(self._compiled(params, state0, lang, rng))
+        wall = time.perf_counter() - t0
+        out = jax.device_get(out)
+        executed = int(out.pop("executed_chunks"))
+        out = {k: np.asarray(v) for k, v in out.items()}
+        out["policy_ms"] = self.clock.latencies_ms()
+        out["wall_s"] = wall
+        out["world_steps"] = self.env.num_worlds * executed * self.replan
+        return out

@@ -1,0 +1,180 @@
+"""``evaluate(policy, tasks, episodes, ...) -> results``: every task's episodes as compiled batched rollouts.
+
+Per task: ``N = min(num_envs, episodes)`` worlds are built once (``envs.make``, layout seeds from the
+evaluation range of :mod:`dem_jax.evaluation.seeds`), and ``ceil(episodes / N)`` batches run through one
+compiled :class:`~dem_jax.evaluation.rollout.Rollout` (only the first ``episodes`` worlds count). Each
+world's instruction is a held-out *evaluation* paraphrase (``envs/paraphrases.py``, split ``"eval"``) with
+the slot of the env's templated instruction filled in; language tokens are computed once per batch before
+the rollout. Envs and compiled rollouts live in an :class:`EvalCache`, so repeated evaluations (training
+hook) compile nothing new and keep memory flat.
+"""
+from __future__ import annotations
+
+import math
+import time
+import zlib
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import jax
+import numpy as np
+
+from dem_jax.evaluation import report
+from dem_jax.evaluation.policies import REFERENCE_POLICIES, PolicyFn, reference_policy
+from dem_jax.evaluation.rollout import Rollout
+from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET
+
+
+class EvalCache:
+    """Envs keyed by (task, N, S, seed_offset, render) and compiled rollouts keyed by env + policy + options."""
+
+    def __init__(self):
+        self.envs: dict[tuple, Any] = {}
+        self.rollouts: dict[tuple, Rollout] = {}
+        self._policies: dict[tuple, PolicyFn] = {}
+
+    def env(self, task: str, num_worlds: int, resolution: int, seed_offset: int, render: bool):
+        """The cached env; a render-free request reuses a rendering env of the same key if one exists."""
+        key = (task, num_worlds, resolution, seed_offset, render)
+        if not render and key not in self.envs and key[:-1] + (True,) in self.envs:
+            return self.envs[key[:-1] + (True,)]
+        if key not in self.envs:
+            import envs
+            self.envs[key] = envs.make(task, num_worlds=num_worlds, resolution=resolution, render=render,
+                                       seed_offset=seed_offset)
+        return self.envs[key]
+
+    def policy(self, policy: str | PolicyFn, env_key: tuple, env) -> PolicyFn:
+        if isinstance(policy, PolicyFn):
+            return policy
+        key = (policy,) + env_key
+        if key not in self._policies:
+            self._policies[key] = reference_policy(policy, env)
+        return self._policies[key]
+
+    def rollout(self, env_key: tuple, env, policy: PolicyFn, **options) -> Rollout:
+        key = env_key + (id(policy), tuple(sorted(options.items())))
+        if key not in self.rollouts:
+            self.rollouts[key] = Rollout(env, policy, **options)
+        return self.rollouts[key]
+
+
+def resolve_tasks(tasks: str | Sequence[str]) -> list[str]:
+    """``"all"`` (every implemented task, registry order), a comma-separated string or a list of names."""
+    import envs
+    if isinstance(tasks, str):
+        names = list(envs.TASKS) if tasks == "all" else [t.strip() for t in tasks.split(",") if t.strip()]
+    else:
+        names = list(tasks)
+    if not names:
+        raise ValueError("no tasks given")
+    unknown = [t for t in names if t not in envs.TASKS]
+    if unknown:
+        raise ValueError(f"unknown or unimplemented tasks {unknown}; implemented: {sorted(envs.TASKS)}")
+    return names
+
+
+def eval_instructions(task: str, templated: Sequence[str], seed: int, batch: int) -> list[str]:
+    """One held-out paraphrase per world (deterministic in seed, task, batch and world index)."""
+    from envs.paraphrases import load_paraphrases
+    table = load_paraphrases()
+    if task not in table:
+        raise KeyError(f"no paraphrases for task {task!r}")
+    tp = table[task]
+    tid = zlib.crc32(task.encode())
+    return [tp.instruction(np.random.default_rng([seed, tid, batch, i]), "eval", text)[1]
+            for i, text in enumerate(templated)]
+
+
+def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episodes: int = 100,
+             num_envs: int = 256, resolution: int = 256, replan: int | None = None,
+             max_steps: int | None = None, seed: int = 0, seed_offset: int = EVAL_SEED_OFFSET,
+             params: Any = None, video_dir: str | Path | None = None, video_episodes: int = 0,
+             time_policy: bool = True, cache: EvalCache | None = None,
+             log: Callable[[str], None] | None = print) -> dict:
+    """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
+
+    Args:
+      policy: a :class:`PolicyFn` or a reference policy name (``expert | random | zero``).
+      params: the policy's params (default ``policy.params``); an argument of the compiled program.
+      replan: actions executed per policy call (default: the policy's; forced to 1 for H = 1).
+      max_steps: control steps per episode (default: the task's horizon).
+      seed / seed_offset: PRNG seed of resets (batch b: ``PRNGKey(seed + 2b)``), policy noise
+        (``PRNGKey(seed + 2b + 1)``) and instructions / the layout seed range (default: evaluation).
+      video_dir, video_episodes: write MP4s of the first ``video_episodes`` episodes of every task.
+    Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
+    stderr, mean_length, policy_ms_median/mean, compile_s, wall_s, steps_per_s, per-episode seeds,
+    instructions, success, length), ``categories``, ``average``, ``totals``, ``videos``.
+    """
+    import envs
+    if isinstance(policy, str) and policy not in REFERENCE_POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; expected a PolicyFn or one of {REFERENCE_POLICIES}")
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes={episodes} and num_envs={num_envs} must be >= 1")
+    if video_episodes and video_dir is None:
+        raise ValueError("video_episodes > 0 needs video_dir")
+    names = resolve_tasks(tasks)
+    cache = cache if cache is not None else EvalCache()
+    n = min(num_envs, episodes)
+    batches = math.ceil(episodes / n)
+    k_video = min(video_episodes, n)
+    needs_images = policy.needs_images if isinstance(policy, PolicyFn) else False
+    render = needs_images or k_video > 0
+    label = policy.name if isinstance(policy, PolicyFn) else policy
+    per_task, videos, t_all = {}, [], time.perf_counter()
+    for task in names:
+        env_key = (task, n, resolution, seed_offset, render)
+        env = cache.env(*env_key)
+        pol = cache.policy(policy, env_key, env)
+        p = pol.params if params is None else params
+        ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video,
+                           time_policy=time_policy)
+        succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
+        for b in range(batches):
+            # Batch b: reset key PRNGKey(seed + 2b), rollout key PRNGKey(seed + 2b + 1). Batch 0 thus has the
+            # layouts and expert noise of `python -m envs.expert_eval --seed <seed>` (same world count,
+            # --seed-offset 0).
+            k_reset = jax.random.PRNGKey(seed + 2 * b)
+            k_roll = jax.random.PRNGKey(seed + 2 * b + 1)
+            state0 = env.reset(k_reset)
+            instr = eval_instructions(task, env.instruction(state0), seed, b)
+            lang = pol.encode(instr) if pol.encode is not None else {}
+            if b == 0:
+                compile_s = ro.compile(p, state0, lang, k_roll)
+            out = ro(p, state0, lang, k_roll)
+            keep = min(n, episodes - b * n)
+            succ += out["success"][:keep].tolist()
+            length += out["length"][:keep].tolist()
+            seeds += out["seed"][:keep].tolist()
+            texts += instr[:keep]
+            lat += out["policy_ms"].tolist()
+            wall += out["wall_s"]
+            steps += out["world_steps"]
+            if b == 0 and k_video:
+                from dem_jax.evaluation.video import write_episode_video
+                for i in range(k_video):
+                    frames = out["frames"][: int(out["length"][i]) + 1, i]
+                    path = Path(video_dir) / f"{task}_ep{i:03d}.mp4"
+                    write_episode_video(path, frames, instr[i], fps=1.0 / env.control_dt)
+                    videos.append(str(path))
+        entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), succ, length)
+        entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
+                     policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
+                     compile_s=compile_s, wall_s=wall, world_steps=steps,
+                     steps_per_s=steps / wall if wall > 0 else None, num_worlds=n, batches=batches,
+                     episode_seeds=seeds, instructions=texts, episode_success=succ, episode_length=length)
+        per_task[task] = entry
+        if log:
+            log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
+                f"({100 * entry['success_rate']:.1f}%), mean length {entry['mean_length']:.1f}, "
+                f"compile {compile_s:.1f}s, run {wall:.1f}s, {entry['steps_per_s'] or 0:.1f} world-steps/s")
+    summary = report.summarize(per_task, envs.CATEGORIES)
+    wall = sum(e["wall_s"] for e in per_task.values())
+    steps = sum(e["world_steps"] for e in per_task.values())
+    totals = {"wall_s": wall, "compile_s": sum(e["compile_s"] for e in per_task.values()),
+              "world_steps": steps, "steps_per_s": steps / wall if wall > 0 else None,
+              "elapsed_s": time.perf_counter() - t_all}
+    config = {"episodes": episodes, "num_envs": n, "resolution": resolution,
+              "replan": ro.replan, "max_steps": max_steps, "seed": seed, "seed_offset": seed_offset}
+    return {"policy": label, "config": config, "tasks": per_task, **summary, "totals": totals,
+            "videos": videos}

@@ -1,0 +1,219 @@
+"""Collect scripted-expert demonstrations into LeRobot v2.1 datasets (one dataset per task).
+
+    python -m envs.collect --tasks all --episodes 500 --out data/kitchen --resolution 64 --num-worlds 16
+
+For every task, batches of ``num_worlds`` worlds are rolled out with the task's scripted expert
+until ``episodes`` successful episodes exist in ``<out>/<Task>``. Per control step the recorder
+keeps both camera images (uint8), the 16-D state, the 12-D action, reward / done; the writer adds
+timestamps and task / episode / frame indices. A world's episode ends at the step after which
+``metrics["success"]`` first holds (kept) or at ``done`` / the horizon without success (dropped).
+Each kept episode stores one sampled *training* paraphrase as its task description (tasks.jsonl,
+episodes.jsonl) and the task name in ``annotation.human.task_name``.
+
+Resumable: a re-run continues from the episodes already committed; batch numbers (hence seeds)
+continue from meta/collect.json and the stored episodes, so no episode is repeated. Finished tasks
+get meta/stats.json. Everything the env must provide is the `envs` contract of docs/interfaces.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
+from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
+from dem_jax.data.writer import DatasetWriter, kitchen_features
+from envs.paraphrases import load_paraphrases
+
+
+def _progress(total: int, initial: int, desc: str):
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, desc=desc, unit="ep", dynamic_ncols=True,
+                file=sys.stderr)
+
+
+def auto_pix_fmt(resolution: int) -> str:
+    """yuv444p below 128 px (4:2:0 chroma costs small renders ~5 dB), yuv420p from 128 px on."""
+    return "yuv444p" if resolution < 128 else "yuv420p"
+
+
+def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: int, seed: int,
+                  max_keep: int, on_commit=None, on_step=None,
+                  patience: float = 2.0) -> tuple[int, int]:
+    """Roll out one batch of ``env.num_worlds``-style worlds; commit up to ``max_keep`` successes.
+
+    Args:
+        env: object with ``reset(key)``, ``step(state, action)``, ``horizon``, ``instruction(state)``.
+        act: ``act(state, key) -> action [N, 12]`` (the expert, jitted by the caller).
+        rng_key: jax PRNG key of this batch. on_commit() / on_step(t, active): progress hooks.
+        patience: once at most a quarter of the worlds is still running and the step exceeds
+            ``patience`` x the longest episode kept in this batch, the stragglers are dropped
+            (they would mostly fail at the horizon); 0 runs every world to the horizon.
+    Returns (worlds rolled out, episodes committed).
+    """
+    import jax
+
+    cams = [video_key(c) for c in DEFAULT_CAMERAS]
+    paraphrases = load_paraphrases()[task]
+    reset_key, act_key = jax.random.split(rng_key)
+    state = env.reset(reset_key)
+    n = int(np.asarray(state.obs["state"]).shape[0])
+    env_texts = list(env.instruction(state))
+    recs = [writer.recorder() for _ in range(n)]
+    active = np.ones(n, bool)
+    kept, longest = 0, 0
+    try:
+        for t in range(int(env.horizon)):
+            action = act(state, jax.random.fold_in(act_key, t))
+            images = np.asarray(state.obs["images"])
+            vec = np.asarray(state.obs["state"], np.float32)
+            action_np = np.asarray(action, np.float32)
+            state = env.step(state, action)
+            success = np.asarray(state.metrics["success"]).astype(bool)
+            done = np.asarray(state.done).astype(bool)
+            reward = np.asarray(state.reward, np.float32)
+            for i in np.flatnonzero(active):
+                recs[i].add({cams[0]: images[i, 0], cams[1]: images[i, 1], STATE_KEY: vec[i],
+                             ACTION_KEY: action_np[i], "next.reward": reward[i],
+                             "next.done": bool(done[i] or success[i])})
+                if success[i] and kept < max_keep:
+                    rng = np.random.default_rng([seed, batch, i])
+                    phrase_id, text = paraphrases.instruction(rng, "train", env_texts[i])
+                    writer.commit(recs[i], text, {"task_name": task, "batch": batch, "world": int(i),
+                                                  "seed": seed, "paraphrase_index": phrase_id,
+                                                  "env_instruction": env_texts[i]})
+                    kept += 1
+                    longest = max(longest, t + 1)
+                    active[i] = False
+                    if on_commit:
+                        on_commit()
+                elif success[i] or done[i]:
+                    recs[i].discard()
+                    active[i] = False
+            if on_step:
+                on_step(t, int(active.sum()))
+            if not active.any() or kept >= max_keep:
+                break
+            if patience and kept and active.sum() * 4 <= n and t + 1 > patience * longest:
+                break
+    finally:
+        for i in np.flatnonzero(active):
+            recs[i].discard()
+    return n, kept
+
+
+def _step_hook(bar, batch: int, horizon: int):
+    if bar is None:
+        return None
+
+    def hook(t, active):
+        if t % 25 == 0:
+            bar.set_postfix_str(f"batch {batch} step {t}/{horizon} active {active}")
+    return hook
+
+
+def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution: int,
+                 seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto",
+                 max_batches: int | None = None, progress: bool = True,
+                 patience: float = 2.0) -> dict:
+    """Collect ``task`` into ``<out>/<task>`` until it holds ``episodes`` episodes (resumable).
+
+    Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min"}.
+    """
+    import jax
+
+    root = Path(out) / task
+    if pix_fmt == "auto":
+        pix_fmt = auto_pix_fmt(resolution)
+    fps = 1.0 / float(getattr(env, "control_dt", 0.05))
+    writer = DatasetWriter(root, kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt), fps=fps,
+                           crf=crf)
+    state_path = root / "meta" / "collect.json"
+    saved = read_json(state_path) if state_path.is_file() else {}
+    next_batch = max([int(saved.get("next_batch", 0))] +
+                     [int(r.get("batch", -1)) + 1 for r in writer.episodes])
+    worlds = int(saved.get("worlds", 0))
+    start_eps, t0 = writer.num_episodes, time.time()
+    bar = _progress(episodes, min(start_eps, episodes), task) if progress else None
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
+    batches = 0
+    try:
+        while writer.num_episodes < episodes and (max_batches is None or batches < max_batches):
+            n, kept = rollout_batch(env, act, jax.random.fold_in(base, next_batch), writer, task,
+                                    next_batch, seed, episodes - writer.num_episodes,
+                                    on_commit=bar.update if bar else None,
+                                    on_step=_step_hook(bar, next_batch, env.horizon),
+                                    patience=patience)
+            worlds += n
+            next_batch += 1
+            batches += 1
+            atomic_write_text(state_path, json.dumps({"next_batch": next_batch, "worlds": worlds,
+                                                      "episodes": writer.num_episodes}))
+            if bar:
+                bar.write(f"{task}: batch {next_batch - 1}: kept {kept}/{n}; "
+                          f"{writer.num_episodes} episodes from {worlds} worlds", file=sys.stderr)
+    finally:
+        if bar:
+            bar.close()
+    if writer.num_episodes:
+        writer.finalize()
+    seconds = time.time() - t0
+    new = writer.num_episodes - start_eps
+    return {"task": task, "episodes": writer.num_episodes, "new_episodes": new, "worlds": worlds,
+            "seconds": round(seconds, 2), "episodes_per_min": round(60.0 * new / max(seconds, 1e-9), 2)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
+    p.add_argument("--episodes", type=int, default=500, help="successful episodes per task")
+    p.add_argument("--out", default="data/kitchen", help="output root (one dataset per task)")
+    p.add_argument("--resolution", type=int, default=64, help="camera resolution S (S x S)")
+    p.add_argument("--num-worlds", type=int, default=16, help="worlds per batch")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--crf", type=int, default=10, help="H.264 constant rate factor (lower = better)")
+    p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
+                   help="auto: yuv444p below 128 px (chroma subsampling costs small renders "
+                        "~5 dB PSNR), else yuv420p (the Kitchen-Demos format; 2x faster decode)")
+    p.add_argument("--max-batches", type=int, default=None, help="stop each task after N batches")
+    p.add_argument("--patience", type=float, default=2.0,
+                   help="drop the last quarter of a batch's worlds once they run longer than this "
+                        "factor x the batch's longest kept episode (0: run all to the horizon)")
+    args = p.parse_args(argv)
+
+    import jax
+
+    import envs
+
+    names = list(envs.TASKS) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",")]
+    unknown = [t for t in names if t not in envs.TASKS]
+    if unknown:
+        p.error(f"unknown tasks {unknown}; known: {sorted(envs.TASKS)}")
+    summaries = []
+    for task in names:
+        env = envs.make(task, num_worlds=args.num_worlds, resolution=args.resolution, render=True)
+        try:  # envs.expert(env) shares the env's model and world count; the contract takes a name
+            expert = envs.expert(env)
+        except (TypeError, ValueError, KeyError):
+            expert = envs.expert(task)
+        act = jax.jit(expert.act)
+        summary = collect_task(task, env, act, args.out, args.episodes, args.resolution,
+                               seed=args.seed, task_id=list(envs.TASKS).index(task), crf=args.crf,
+                               pix_fmt=args.pix_fmt, max_batches=args.max_batches,
+                               patience=args.patience)
+        summaries.append(summary)
+        print(json.dumps(summary), flush=True)
+    total = sum(s["new_episodes"] for s in summaries)
+    secs = sum(s["seconds"] for s in summaries)
+    print(json.dumps({"new_episodes": total, "seconds": round(secs, 1),
+                      "episodes_per_min": round(60 * total / max(secs, 1e-9), 2)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

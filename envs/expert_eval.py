@@ -1,0 +1,57 @@
+"""Scripted-expert success table: `python -m envs.expert_eval --tasks OpenDrawer,... --seeds 200`.
+
+Per task: N randomised kitchens (one batch), success false at reset, expert rollout until every
+world has succeeded or `--max-steps` / the task horizon; prints success rate, NaN check, steps.
+Physics only (render off): the predicates use privileged state.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import envs  # noqa: F401  (configures XLA before jax)
+import jax
+import jax.numpy as jp
+import numpy as np
+
+
+def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0) -> dict:
+    env = envs.make(task, num_worlds=seeds, render=False)
+    ex = envs.expert(env)
+    t0 = time.time()
+    s = env.reset(jax.random.PRNGKey(seed))
+    succ_reset = np.asarray(s.metrics["success"])
+    rng = jax.random.PRNGKey(seed + 1)
+    steps = min(max_steps, env.horizon)
+    nan = False
+    for i in range(steps):
+        rng, k = jax.random.split(rng)
+        s = env.step_physics(s, ex.act(s, k))
+        if i % 25 == 0:
+            nan |= bool(jp.isnan(s.data.qpos).any())
+            if bool(s.metrics["success_ever"].all()):
+                break
+    nan |= bool(jp.isnan(s.data.qpos).any())
+    return dict(task=task, n=seeds, success=float(np.asarray(s.metrics["success_ever"]).mean()),
+                success_at_reset=float(succ_reset.mean()), nan=nan, steps=i + 1,
+                seconds=time.time() - t0)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--tasks", default=",".join(sorted(envs.TASKS)))
+    p.add_argument("--seeds", type=int, default=200)
+    p.add_argument("--max-steps", type=int, default=400)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    print("| task | category | worlds | expert success | success at reset | NaN | steps | s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for t in a.tasks.split(","):
+        r = evaluate(t, a.seeds, a.max_steps, a.seed)
+        print(f"| {t} | {envs.TASKS[t].category} | {r['n']} | {r['success']:.3f} | "
+              f"{r['success_at_reset']:.3f} | {r['nan']} | {r['steps']} | {r['seconds']:.0f} |",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,244 @@
+"""Procedural kitchen MJCF: ONE model structure for every task, layout and episode.
+
+World frame: x points from the robot to the back wall (wall face at x = 1.0 m), z up, the counter
+front edge at x = 0.40 m, counter top at z = 0.90 m. Counter-top fixtures sit in five 0.6 m slots
+along y (`SLOTS_Y`); per episode `envs.layout` permutes which fixture is in which slot by writing
+per-world `body_pos` (and colours, lights, camera jitter) — the structure never changes, so one jit
+compilation serves all tasks and layouts.
+
+Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z), `sink` (faucet lever
+`faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push button `mw_button` slide),
+`coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet` (wall cabinet over
+the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects: `obj`
+(box, pick-place), `mug`. Later tasks (fridge, dishwasher, toaster oven, kettle, blender, stand
+mixer) get new slots beyond `SLOTS_Y` (the counter is extended) without changing these bodies.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+import mujoco
+import numpy as np
+
+from envs import collision, robot
+
+COUNTER_X = 0.40          # counter front edge (m)
+WALL_X = 1.00             # back wall face (m)
+COUNTER_Z = 0.90          # counter top surface (m)
+SLOTS_Y = (-1.2, -0.6, 0.0, 0.6, 1.2)
+COUNTER_FIXTURES = ("stove", "sink", "microwave", "coffee", "prep")
+KNOB_Y = (0.21, 0.07, -0.07, -0.21)   # knob offsets in the stove slot, robot's left to right
+KNOB_NAMES = ("rear left", "front left", "front right", "rear right")
+DRAWER_RANGE = 0.30       # m
+DOOR_RANGE = 2.0          # rad (cabinet door), RoboCasa normalises by pi/2
+CAB_INTERIOR = ((0.64, 0.98), (-0.20, 0.20), (1.40, 1.83))  # x, y (slot-relative), z (m)
+OBJ_HALF = (0.025, 0.025, 0.035)   # nominal pick object half size (m)
+MUG_HALF = (0.032, 0.032, 0.045)
+COFFEE_SITE = (0.77, 0.0, 0.012)  # mug receptacle site in the coffee slot frame (m)
+
+# Palette slots: geoms sharing a slot share a random colour per episode.
+PALETTE = ("floor", "wall", "counter", "cabinet", "handle", "steel", "dark", "appliance",
+           "object", "mug", "accent")
+
+
+class _Builder:
+    """Collects geom XML with names so that palette slots map to geom ids after compiling."""
+
+    def __init__(self):
+        self.palette: dict[str, str] = {}
+        self.n = 0
+
+    def geom(self, kind: str, size, pos, palette: str, cls: str, extra: str = "") -> str:
+        name = f"k{self.n}"
+        self.n += 1
+        self.palette[name] = palette
+        s = " ".join(f"{v:.4f}" for v in size)
+        p = " ".join(f"{v:.4f}" for v in pos)
+        return f'<geom name="{name}" type="{kind}" size="{s}" pos="{p}" {cls} {extra}/>'
+
+    def box(self, lo, hi, palette, cls=collision.VISUAL, extra=""):
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        return self.geom("box", (hi - lo) / 2, (hi + lo) / 2, palette, cls, extra)
+
+
+def _look_at(pos, target) -> str:
+    """MJCF `xyaxes` for a camera at `pos` looking at `target` (world z up)."""
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    return " ".join(f"{v:.4f}" for v in (*x, *y))
+
+
+def _room(b: _Builder) -> str:
+    b.palette["floor"] = "floor"
+    g = ['<geom name="floor" type="plane" size="4 4 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
+         b.box((WALL_X, -1.6, 0), (WALL_X + 0.05, 1.6, 2.4), "wall"),
+         b.box((COUNTER_X, -1.5, COUNTER_Z - 0.04), (WALL_X, 1.5, COUNTER_Z), "counter",
+               collision.STATIC),
+         b.box((COUNTER_X + 0.05, -1.5, 0.1), (WALL_X, 1.5, COUNTER_Z - 0.04), "cabinet"),
+         b.box((COUNTER_X + 0.09, -1.5, 0), (WALL_X, 1.5, 0.1), "dark"),
+         b.box((WALL_X - 0.01, -1.5, COUNTER_Z), (WALL_X, 1.5, COUNTER_Z + 0.5), "accent")]
+    return "\n".join(g)
+
+
+def _stove(b: _Builder) -> str:
+    g = [b.box((0.42, -0.3, 0), (WALL_X, 0.3, 0.02), "dark")]
+    for bx in (0.66, 0.86):
+        for by in (-0.15, 0.15):
+            g.append(b.geom("cylinder", (0.09, 0.004), (bx, by, 0.022), "steel", collision.VISUAL))
+    for i, ky in enumerate(KNOB_Y):
+        g.append(f'<body name="knob{i}" pos="0.5 {ky} 0.02">'
+                 f'<joint name="knob{i}" type="hinge" axis="0 0 1" range="-3.1 3.1" damping="0.05" '
+                 'frictionloss="0.02" armature="0.002"/>'
+                 '<inertial pos="0 0 0.01" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
+                 + b.geom("cylinder", (0.022, 0.006), (0, 0, 0.006), "steel", collision.VISUAL)
+                 + b.box((-0.03, -0.006, 0.0), (0.03, 0.006, 0.026), "handle", collision.HANDLE,
+                         'friction="1.5 0.05 0.001"')
+                 + "</body>")
+    return '<body name="stove" pos="0 0 0.9">' + "\n".join(g) + "</body>"
+
+
+def _sink(b: _Builder) -> str:
+    g = [b.box((0.52, -0.24, 0), (0.88, 0.24, 0.004), "steel"),
+         b.box((0.55, -0.21, 0.0), (0.85, 0.21, 0.006), "dark"),
+         b.box((0.93, -0.02, 0), (0.97, 0.02, 0.30), "steel"),
+         b.box((0.78, -0.015, 0.27), (0.95, 0.015, 0.30), "steel"),
+         '<body name="faucet_handle" pos="0.92 0.17 0.0">'
+         '<joint name="faucet_handle" type="hinge" axis="0 0 1" range="0 1.57" damping="0.2" '
+         'frictionloss="0.05"/>'
+         '<inertial pos="-0.05 0 0.05" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>'
+         + b.box((-0.02, -0.02, 0), (0.02, 0.02, 0.06), "steel")
+         + b.box((-0.15, -0.011, 0.045), (0.0, 0.011, 0.065), "handle", collision.HANDLE)
+         + "</body>"]
+    return '<body name="sink" pos="0 0 0.9">' + "\n".join(g) + "</body>"
+
+
+def _microwave(b: _Builder) -> str:
+    g = [b.box((0.62, -0.25, 0), (WALL_X - 0.02, 0.25, 0.30), "appliance"),
+         b.box((0.612, 0.10, 0.02), (0.62, 0.24, 0.28), "dark"),
+         '<body name="mw_door" pos="0.62 -0.25 0">'
+         '<joint name="mw_door" type="hinge" axis="0 0 1" range="0 1.7" damping="1" frictionloss="0.2"/>'
+         '<inertial pos="-0.01 0.17 0.15" mass="0.5" diaginertia="0.005 0.005 0.005"/>'
+         + b.box((-0.02, 0.0, 0.02), (0.0, 0.34, 0.28), "dark")
+         + b.box((-0.04, 0.30, 0.08), (-0.02, 0.32, 0.22), "handle")
+         + "</body>",
+         '<body name="mw_button" pos="0.612 0.17 0.10">'
+         '<joint name="mw_button" type="slide" axis="1 0 0" range="0 0.012" stiffness="300" '
+         'damping="3"/>'
+         '<inertial pos="0 0 0" mass="0.02" diaginertia="1e-6 1e-6 1e-6"/>'
+         + b.box((-0.014, -0.03, -0.025), (0.0, 0.03, 0.025), "accent", collision.HANDLE)
+         + "</body>"]
+    return '<body name="microwave" pos="0 0 0.9">' + "\n".join(g) + "</body>"
+
+
+def _coffee(b: _Builder) -> str:
+    g = [b.box((0.88, -0.13, 0), (WALL_X - 0.01, 0.13, 0.42), "appliance"),
+         b.box((0.68, -0.11, 0.31), (0.88, 0.11, 0.42), "appliance"),
+         b.geom("cylinder", (0.02, 0.015), (0.77, 0, 0.295), "steel", collision.VISUAL),
+         b.box((0.68, -0.11, 0), (0.88, 0.11, 0.012), "dark", collision.STATIC),
+         f'<site name="coffee_site" pos="{" ".join(map(str, COFFEE_SITE))}" size="0.01" group="3"/>']
+    return '<body name="coffee" pos="0 0 0.9">' + "\n".join(g) + "</body>"
+
+
+def _prep(b: _Builder) -> str:
+    g = [b.box((0.7, -0.25, 0), (0.9, -0.05, 0.01), "accent")]  # a cutting board
+    return '<body name="prep" pos="0 0 0.9">' + "\n".join(g) + "</body>"
+
+
+def _cabinet(b: _Builder) -> str:
+    (x0, x1), (y0, y1), (z0, z1) = CAB_INTERIOR
+    t = 0.02
+    g = [b.box((x0 - t, y0 - t, z0 - t), (WALL_X, y1 + t, z0), "cabinet", collision.STATIC),
+         b.box((x0 - t, y0 - t, z1), (WALL_X, y1 + t, z1 + t), "cabinet"),
+         b.box((x0 - t, y0 - t, z0), (WALL_X, y0, z1), "cabinet", collision.STATIC),
+         b.box((x0 - t, y1, z0), (WALL_X, y1 + t, z1), "cabinet", collision.STATIC),
+         f'<body name="cab_door" pos="{x0 - t} {y1 + t} {z0 - t}">'
+         f'<joint name="cab_door" type="hinge" axis="0 0 -1" range="0 {DOOR_RANGE}" damping="1" '
+         'frictionloss="0.3"/>'
+         '<inertial pos="-0.01 -0.22 0.23" mass="1" diaginertia="0.02 0.02 0.02"/>'
+         + b.box((-0.02, -(y1 - y0) - 2 * t, 0), (0.0, 0.0, z1 - z0 + 2 * t), "cabinet")
+         + b.box((-0.06, -0.40, 0.06), (-0.045, -0.385, 0.20), "handle", collision.HANDLE)
+         + b.box((-0.045, -0.40, 0.06), (-0.02, -0.385, 0.075), "handle")
+         + b.box((-0.045, -0.40, 0.185), (-0.02, -0.385, 0.20), "handle")
+         + "</body>"]
+    return '<body name="cabinet" pos="0 0 0">' + "\n".join(g) + "</body>"
+
+
+def _drawer(b: _Builder) -> str:
+    g = ['<body name="drawer" pos="0 0 0">'
+         f'<joint name="drawer" type="slide" axis="-1 0 0" range="0 {DRAWER_RANGE}" damping="5" '
+         'frictionloss="1"/>'
+         '<inertial pos="0.65 0 0.7" mass="1" diaginertia="0.02 0.02 0.02"/>'
+         + b.box((0.42, -0.26, 0.60), (0.445, 0.26, 0.84), "cabinet")
+         + b.box((0.445, -0.24, 0.62), (0.90, 0.24, 0.635), "dark", collision.STATIC)
+         + b.box((0.445, -0.25, 0.62), (0.90, -0.24, 0.76), "dark", collision.STATIC)
+         + b.box((0.445, 0.24, 0.62), (0.90, 0.25, 0.76), "dark", collision.STATIC)
+         + b.box((0.375, -0.008, 0.70), (0.39, 0.008, 0.80), "handle", collision.HANDLE)
+         + b.box((0.39, -0.008, 0.70), (0.42, 0.008, 0.715), "handle")
+         + b.box((0.39, -0.008, 0.785), (0.42, 0.008, 0.80), "handle")
+         + "</body>"]
+    return "\n".join(g)
+
+
+def _objects(b: _Builder) -> str:
+    o = ('<body name="obj" pos="0.55 0 0.95"><freejoint name="obj"/>'
+         + b.geom("box", OBJ_HALF, (0, 0, 0), "object", collision.OBJECT,
+                  'mass="0.1" friction="1.5 0.01 0.001" condim="3"')
+         + "</body>")
+    m = ('<body name="mug" pos="0.55 0.3 0.95"><freejoint name="mug"/>'
+         + b.geom("box", MUG_HALF, (0, 0, 0), "mug", collision.OBJECT,
+                  'mass="0.15" friction="1.5 0.01 0.001" condim="3"')
+         + b.box((-0.01, MUG_HALF[1], -0.025), (0.01, MUG_HALF[1] + 0.025, 0.025), "mug")
+         + "</body>")
+    return o + m
+
+
+SCENE_CAM_POS = (-0.55, 0.30, 1.75)       # base frame (m)
+SCENE_CAM_TARGET = (0.75, -0.05, 0.95)
+
+
+@dataclasses.dataclass(frozen=True)
+class Kitchen:
+    """The compiled kitchen: MuJoCo model plus palette slot of every kitchen geom (-1 = robot)."""
+    mj_model: mujoco.MjModel
+    geom_palette: np.ndarray   # int32 [ngeom]
+
+
+@functools.lru_cache(maxsize=4)
+def build(timestep: float = 0.01) -> Kitchen:
+    """Compiles the kitchen + PandaOmron MJCF (cached)."""
+    b = _Builder()
+    cam = (f'<camera name="scene" pos="{" ".join(map(str, SCENE_CAM_POS))}" '
+           f'xyaxes="{_look_at(SCENE_CAM_POS, SCENE_CAM_TARGET)}" fovy="60"/>')
+    body, meshes = robot.robot_mjcf(cam)
+    root = robot.robosuite_assets()
+    assets = "".join(f'<mesh name="{n}" file="{os.path.join(root, p)}"/>' for n, p in meshes)
+    fixtures = "\n".join([_room(b), _stove(b), _sink(b), _microwave(b), _coffee(b), _prep(b),
+                          _cabinet(b), _drawer(b), _objects(b)])
+    xml = f"""<mujoco model="dem_kitchen">
+<compiler angle="radian" autolimits="true"/>
+<option timestep="{timestep}" integrator="implicitfast" iterations="6" ls_iterations="8">
+  <flag eulerdamp="disable"/>
+</option>
+<custom><numeric name="max_contact_points" data="24"/><numeric name="max_geom_pairs" data="12"/></custom>
+<visual><headlight ambient="0.3 0.3 0.3" diffuse="0.4 0.4 0.4"/></visual>
+<asset>{assets}<material name="default" rgba="1 1 1 1"/></asset>
+<worldbody>
+<light name="light0" pos="0.3 0.5 2.4" dir="0.3 -0.1 -1" diffuse="0.6 0.6 0.6" directional="false"
+  cutoff="80" castshadow="false"/>
+<light name="light1" pos="-0.5 -0.8 2.2" dir="0.5 0.3 -1" diffuse="0.3 0.3 0.3" directional="true"
+  castshadow="false"/>
+{fixtures}
+{body}
+</worldbody>
+<actuator>{robot.robot_actuators()}</actuator>
+</mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    pal = np.full((m.ngeom,), -1, np.int32)
+    for name, slot in b.palette.items():
+        pal[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)] = PALETTE.index(slot)
+    return Kitchen(mj_model=m, geom_palette=pal)

@@ -1,0 +1,87 @@
+"""Per-episode kitchen randomisation as per-world MJX model fields (Playground-style vmapping).
+
+`sample(rng, kit)` returns (fields, layout) for ONE world (vmap it):
+- fields: model fields that differ per world — body_pos (fixture placement), geom_rgba (colours of
+  every kitchen surface), geom_size / geom_rbound (pick object size), light_pos / light_dir /
+  light_diffuse, cam_pos / cam_quat (scene camera jitter);
+- layout: what tasks need to know — `slot` int32 [5] (slot index of each counter fixture in
+  kitchen_mjcf.COUNTER_FIXTURES order), `fixture_y` f32 [5] (m), `drawer_y`, `cabinet_y` (m).
+The wall cabinet always hangs over the prep slot; the drawer sits under a random slot.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from envs import kitchen_mjcf as km
+
+FIELDS = ("body_pos", "geom_rgba", "geom_size", "geom_rbound", "light_pos", "light_dir",
+          "light_diffuse", "cam_pos", "cam_quat")
+
+# Base colour (RGB) and per-channel jitter for every palette slot, in km.PALETTE order.
+_PAL_BASE = np.array([
+    [0.55, 0.45, 0.35], [0.85, 0.83, 0.78], [0.75, 0.72, 0.68], [0.55, 0.40, 0.28],
+    [0.70, 0.70, 0.72], [0.72, 0.72, 0.75], [0.12, 0.12, 0.13], [0.85, 0.85, 0.85],
+    [0.80, 0.25, 0.20], [0.25, 0.45, 0.80], [0.35, 0.55, 0.40]], np.float32)
+_PAL_JITTER = np.array([0.25, 0.15, 0.25, 0.3, 0.15, 0.1, 0.05, 0.15, 0.5, 0.5, 0.4], np.float32)
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, dict]:
+    """One world's randomised model fields and layout (see module doc). rng: PRNG key."""
+    ks = jax.random.split(rng, 10)
+    slot = jax.random.permutation(ks[0], len(km.SLOTS_Y)).astype(jp.int32)
+    slots_y = jp.asarray(km.SLOTS_Y, jp.float32)
+    fixture_y = slots_y[slot]
+    prep_y = fixture_y[km.COUNTER_FIXTURES.index("prep")]
+    drawer_y = slots_y[jax.random.randint(ks[1], (), 0, len(km.SLOTS_Y))]
+
+    body_pos = jp.asarray(mjm.body_pos, jp.float32)
+    for i, bid in enumerate(ids.fixture_bodies):
+        body_pos = body_pos.at[bid, 1].set(fixture_y[i])
+    body_pos = body_pos.at[ids.body["cabinet"], 1].set(prep_y)
+    body_pos = body_pos.at[ids.body["drawer"], 1].set(drawer_y)
+
+    base = jp.asarray(_PAL_BASE)
+    pal = jp.clip(base + jax.random.uniform(ks[2], base.shape, minval=-1, maxval=1)
+                  * jp.asarray(_PAL_JITTER)[:, None], 0.03, 1.0)
+    rgba0 = jp.asarray(mjm.geom_rgba, jp.float32)
+    gp = jp.asarray(geom_palette)
+    shade = 1.0 + 0.08 * jax.random.uniform(ks[3], (mjm.ngeom, 1), minval=-1, maxval=1)
+    kitchen_rgb = jp.clip(pal[jp.maximum(gp, 0)] * shade, 0.0, 1.0)
+    geom_rgba = jp.where((gp >= 0)[:, None], jp.concatenate([kitchen_rgb, rgba0[:, 3:]], 1), rgba0)
+
+    gid = mjm.body_geomadr[ids.body["obj"]]
+    half = jp.asarray(km.OBJ_HALF) * jax.random.uniform(ks[4], (3,), minval=0.8, maxval=1.15)
+    half = half.at[:2].set(jp.minimum(half[:2], 0.03))  # stays graspable (gripper opens 8 cm)
+    geom_size = jp.asarray(mjm.geom_size, jp.float32).at[gid].set(half)
+    geom_rbound = jp.asarray(mjm.geom_rbound, jp.float32).at[gid].set(jp.linalg.norm(half))
+
+    light_pos = jp.asarray(mjm.light_pos, jp.float32) + jax.random.uniform(
+        ks[5], mjm.light_pos.shape, minval=-0.4, maxval=0.4)
+    light_dir = jp.asarray(mjm.light_dir, jp.float32) + jax.random.uniform(
+        ks[6], mjm.light_dir.shape, minval=-0.25, maxval=0.25)
+    light_dir = light_dir / jp.linalg.norm(light_dir, axis=-1, keepdims=True)
+    light_diffuse = jp.asarray(mjm.light_diffuse, jp.float32) * jax.random.uniform(
+        ks[7], (mjm.nlight, 1), minval=0.7, maxval=1.3)
+
+    cam_pos = jp.asarray(mjm.cam_pos, jp.float32).at[0].add(
+        jax.random.uniform(ks[8], (3,), minval=-0.02, maxval=0.02))
+    axis_angle = jax.random.uniform(ks[9], (3,), minval=-0.03, maxval=0.03)  # ~1.7 deg
+    ang = jp.linalg.norm(axis_angle) + 1e-9
+    dq = jp.concatenate([jp.cos(ang / 2)[None], jp.sin(ang / 2) * axis_angle / ang])
+    cam_quat = jp.asarray(mjm.cam_quat, jp.float32)
+    cam_quat = cam_quat.at[0].set(_quat_mul(dq, cam_quat[0]))
+
+    fields = dict(body_pos=body_pos, geom_rgba=geom_rgba, geom_size=geom_size,
+                  geom_rbound=geom_rbound, light_pos=light_pos, light_dir=light_dir,
+                  light_diffuse=light_diffuse, cam_pos=cam_pos, cam_quat=cam_quat)
+    layout = dict(slot=slot, fixture_y=fixture_y, drawer_y=drawer_y, cabinet_y=prep_y)
+    return fields, layout

@@ -1,0 +1,87 @@
+"""Task registry, paper Table I categories, `make`, `default_config` and `expert`."""
+from __future__ import annotations
+
+import jax
+
+from envs.env import KitchenEnv
+from envs.tasks.coffee_setup_mug import CoffeeSetupMug
+from envs.tasks.navigate_kitchen import NavigateKitchen
+from envs.tasks.open_cabinet import OpenCabinet
+from envs.tasks.open_drawer import OpenDrawer
+from envs.tasks.pick_place_counter_to_cabinet import PickPlaceCounterToCabinet
+from envs.tasks.turn_off_stove import TurnOffStove
+from envs.tasks.turn_on_microwave import TurnOnMicrowave
+from envs.tasks.turn_on_sink_faucet import TurnOnSinkFaucet
+
+# All 18 RoboCasa target tasks by the paper's Table I skill categories (implemented or not).
+CATEGORIES = {
+    "pick-and-place": ("PickPlaceCounterToCabinet", "PickPlaceCounterToStove",
+                       "PickPlaceDrawerToCounter", "PickPlaceSinkToCounter",
+                       "PickPlaceToasterToCounter"),
+    "doors": ("OpenCabinet", "CloseFridge", "CloseToasterOvenDoor", "CloseBlenderLid",
+              "OpenStandMixerHead"),
+    "drawers": ("OpenDrawer", "SlideDishwasherRack"),
+    "knobs": ("TurnOffStove",),
+    "levers": ("TurnOnSinkFaucet",),
+    "buttons": ("TurnOnMicrowave", "TurnOnElectricKettle"),
+    "insertion": ("CoffeeSetupMug",),
+    "navigation": ("NavigateKitchen",),
+}
+
+TASKS = {cls.name: cls for cls in (OpenDrawer, TurnOnSinkFaucet, TurnOnMicrowave,
+                                   NavigateKitchen)}
+TASKS.update({cls.name: cls for cls in (PickPlaceCounterToCabinet, CoffeeSetupMug)})
+TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
+
+
+def _task(name):
+    if name not in TASKS:
+        known = sorted(t for ts in CATEGORIES.values() for t in ts)
+        status = "not implemented yet" if name in known else "unknown"
+        raise ValueError(f"task {name!r} is {status}; implemented: {sorted(TASKS)}")
+    return TASKS[name]()
+
+
+def default_config(task_name: str) -> dict:
+    """Default `make` overrides for a task (all keys can be overridden)."""
+    t = _task(task_name)
+    return dict(num_worlds=16, resolution=64, render=True, seed_offset=0, impl="jax",
+                timestep=0.01, substeps=5, horizon=t.horizon)
+
+
+def make(task_name, **overrides) -> KitchenEnv:
+    """KitchenEnv for one task name, or a list/tuple of names (a mixed batch: world w gets task
+    w mod T unless reset is given task_ids)."""
+    names = [task_name] if isinstance(task_name, str) else list(task_name)
+    cfg = default_config(names[0])
+    if len(names) > 1:
+        cfg["horizon"] = max(_task(n).horizon for n in names)
+    unknown = set(overrides) - set(cfg)
+    if unknown:
+        raise ValueError(f"unknown env overrides {sorted(unknown)}; known: {sorted(cfg)}")
+    cfg.update(overrides)
+    return KitchenEnv([_task(n) for n in names], **cfg)
+
+
+class Expert:
+    """Batched scripted expert: `act(state, rng) -> action f32 [N, 12]` (jit-compiled)."""
+
+    def __init__(self, env: KitchenEnv):
+        self.env = env
+        self.act = jax.jit(self._act)
+
+    def _act(self, state, rng):
+        env = self.env
+        keys = jax.random.split(rng, env.num_worlds)
+
+        def one(d, info, k):
+            return env._task_switch(info["task_id"], "expert", d, info, k)
+        return jax.vmap(one)(state.data, state.info, keys)
+
+
+def expert(task_name_or_env) -> Expert:
+    """Expert for an env (preferred: shares its model) or a task name (builds a 1-world-free env
+    with render off; pass the env you step instead when you have one)."""
+    if isinstance(task_name_or_env, KitchenEnv):
+        return Expert(task_name_or_env)
+    return Expert(make(task_name_or_env, render=False))

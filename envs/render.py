@@ -1,0 +1,61 @@
+"""Batched camera images with `mjx.render` (the MuJoCo Warp ray tracer), for all worlds at once.
+
+The render context fixes nworld and resolution at creation. Physics may run in the JAX impl:
+before each render the world poses it computed (geom/camera poses, lights from the per-world
+model fields) are copied into per-world Warp Data (`jax.vmap(mjx.make_data(impl="warp"))`, made
+inside the traced call), then `refit_bvh` + `render` run under vmap with per-world Warp model
+fields (geom_rgba, lights). Camera 0 = scene (robot-mounted), camera 1 = wrist.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jp
+import mujoco
+from mujoco import mjx
+
+RENDER_FIELDS = ("geom_rgba", "light_diffuse")
+
+
+class Renderer:
+    """Renders uint8 RGB [N, 2, H, W, 3] of cameras (scene, wrist) for N worlds."""
+
+    def __init__(self, mjm: mujoco.MjModel, num_worlds: int, resolution: int):
+        if num_worlds < 1 or resolution < 8:
+            raise ValueError(f"need num_worlds >= 1 and resolution >= 8, got {num_worlds}, "
+                             f"{resolution}")
+        self.mjm = mjm
+        self.n = num_worlds
+        self.res = resolution
+        self.mw = mjx.put_model(mjm, impl="warp")
+        self.rc = mjx.create_render_context(
+            mjm=mjm, nworld=num_worlds, cam_res=(resolution, resolution), use_textures=False,
+            use_shadows=False, render_rgb=True, render_depth=False, enabled_geom_groups=[0, 1],
+            background_color=(0.6, 0.7, 0.8, 1.0))
+
+    def _warp_data(self):
+        mjm = self.mjm
+        return jax.vmap(lambda _: mjx.make_data(mjm, impl="warp", naconmax=1, njmax=1))(
+            jp.arange(self.n))
+
+    def __call__(self, fields: dict, geom_xpos, geom_xmat, cam_xpos, cam_xmat) -> jp.ndarray:
+        """fields: per-world model fields (layout.FIELDS, leading axis N); poses [N, ...] from
+        the physics Data. Returns uint8 [N, 2, H, W, 3]."""
+        dw = self._warp_data()
+        light_xdir = fields["light_dir"]
+        dw = dw.tree_replace({
+            "geom_xpos": geom_xpos, "geom_xmat": geom_xmat.reshape(dw.geom_xmat.shape),
+            "cam_xpos": cam_xpos, "cam_xmat": cam_xmat.reshape(dw.cam_xmat.shape),
+            "_impl.light_xpos": fields["light_pos"].reshape(dw._impl.light_xpos.shape),
+            "_impl.light_xdir": light_xdir.reshape(dw._impl.light_xdir.shape)})
+        mw, rc = self.mw, self.rc.pytree()
+
+        def one(f, d):
+            m = mw.tree_replace({k: f[k] for k in RENDER_FIELDS})
+            d = mjx.refit_bvh(m, d, rc)
+            rgb, _, _ = mjx.render(m, d, rc)
+            return rgb
+
+        packed = jax.vmap(one)({k: fields[k] for k in RENDER_FIELDS}, dw)
+        cams = [mjx.get_rgb(rc, c, packed) for c in (0, 1)]
+        img = jp.stack(cams, axis=1)  # [N, 2, H, W, 3] float in [0, 1]
+        return jp.clip(jp.round(img * 255.0), 0, 255).astype(jp.uint8)

@@ -1,0 +1,73 @@
+"""Closed-loop evaluation on the MJX kitchen suite (the paper's Table I).
+
+    python evaluate.py --checkpoint runs/x [--tasks all] [--episodes 100] [--num-envs 256]
+                       [--resolution 256] [--replan 8] [--out runs/x/eval] [--videos 2]
+    python evaluate.py --policy expert|random|zero --tasks OpenDrawer --episodes 16 --resolution 64
+
+Every task's episodes run as batched rollouts inside one compiled ``lax.scan`` (physics, both cameras and
+the policy); instructions are held-out evaluation paraphrases; layouts come from the evaluation seed range
+(disjoint from the demonstrations'). Writes ``results.json`` / ``results.md`` and MP4s of the first
+``--videos`` episodes per task into ``--out``. See docs/evaluation.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import dem_jax  # noqa: F401  (XLA flags before jax starts)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="training workdir (or its checkpoints/ dir) to evaluate")
+    src.add_argument("--policy", choices=("expert", "random", "zero"), help="a reference policy instead")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    p.add_argument("--tasks", default="all", help="'all' (implemented tasks) or comma-separated names")
+    p.add_argument("--episodes", type=int, default=100, help="episodes per task")
+    p.add_argument("--num-envs", type=int, default=256, help="parallel worlds per batch")
+    p.add_argument("--resolution", type=int, default=256, help="camera resolution S (S x S px)")
+    p.add_argument("--replan", type=int, default=None,
+                   help="actions executed per policy call (default: the checkpoint's model.replan_every, "
+                        "8 for chunk 16; always 1 for single-action policies)")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: task horizon)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (resets, instructions, policy noise)")
+    p.add_argument("--seed-offset", type=int, default=None,
+                   help="layout seed offset (default: the evaluation range, dem_jax.evaluation.seeds)")
+    p.add_argument("--videos", type=int, default=2, help="MP4s of the first k episodes per task (0: none)")
+    p.add_argument("--no-time-policy", action="store_true", help="skip in-loop policy latency callbacks")
+    p.add_argument("--out", default=None, help="output dir (default: <checkpoint>/eval or runs/eval_<policy>)")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import envs
+    from dem_jax.evaluation import EVAL_SEED_OFFSET, evaluate, load_policy, to_markdown, write_reports
+
+    if args.checkpoint:
+        policy = load_policy(args.checkpoint, args.step)
+        out = Path(args.out or Path(args.checkpoint) / "eval")
+    else:
+        policy = args.policy
+        out = Path(args.out or f"runs/eval_{args.policy}")
+    try:
+        result = evaluate(policy, tasks=args.tasks, episodes=args.episodes, num_envs=args.num_envs,
+                          resolution=args.resolution, replan=args.replan, max_steps=args.max_steps,
+                          seed=args.seed, seed_offset=EVAL_SEED_OFFSET if args.seed_offset is None
+                          else args.seed_offset, video_dir=out / "videos" if args.videos else None,
+                          video_episodes=args.videos, time_policy=not args.no_time_policy)
+    except ValueError as e:
+        sys.exit(f"evaluate.py: {e}")
+    paths = write_reports(result, out, envs.CATEGORIES)
+    print(to_markdown(result, envs.CATEGORIES))
+    print(json.dumps({"totals": result["totals"], "results": {k: str(v) for k, v in paths.items()},
+                      "videos": result["videos"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

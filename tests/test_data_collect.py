@@ -1,0 +1,154 @@
+"""envs.collect against a tiny fake env honouring the `envs` contract (docs/interfaces.md)."""
+import json
+from dataclasses import dataclass, field
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs import collect
+from envs.paraphrases import load_paraphrases
+
+from dem_jax.data import LeRobotDataset
+from dem_jax.data.loader import DataLoader
+
+
+@dataclass
+class FakeState:
+    obs: dict
+    reward: np.ndarray
+    done: np.ndarray
+    metrics: dict
+    info: dict = field(default_factory=dict)
+
+
+class FakeEnv:
+    """N worlds; world i succeeds after ``goal[i]`` steps, or never when goal[i] > horizon."""
+
+    horizon, control_dt = 10, 0.05
+
+    def __init__(self, num_worlds=4, resolution=16, crash_at_call=None, goals=None):
+        self.n, self.s, self.crash_at_call, self.calls = num_worlds, resolution, crash_at_call, 0
+        self.goals = goals
+
+    def _obs(self, seed, t):
+        img = (np.arange(self.s * self.s * 3).reshape(self.s, self.s, 3) + seed[:, None, None, None]
+               * 17 + t[:, None, None, None] * 5) % 200
+        images = np.stack([img, 255 - img], 1).astype(np.uint8)
+        state = np.concatenate([seed[:, None] + t[:, None] * 0.1 + np.zeros((self.n, 15)),
+                                t[:, None] * 1.0], 1).astype(np.float32)
+        return {"images": images, "state": state}
+
+    def reset(self, key):
+        seed = np.asarray(jax.random.randint(key, (self.n,), 0, 1000))
+        goal = 3 + seed % 9 if self.goals is None else np.asarray(self.goals)  # > 10: never succeeds
+        t = np.zeros(self.n, np.int64)
+        return FakeState(self._obs(seed, t), np.zeros(self.n, np.float32), np.zeros(self.n, bool),
+                         {"success": np.zeros(self.n, bool)}, {"seed": seed, "goal": goal, "step": t})
+
+    def step(self, state, action):
+        self.calls += 1
+        if self.crash_at_call is not None and self.calls == self.crash_at_call:
+            raise KeyboardInterrupt("simulated crash")
+        assert action.shape == (self.n, 12)
+        t = state.info["step"] + 1
+        success = t >= state.info["goal"]
+        return FakeState(self._obs(state.info["seed"], t), success.astype(np.float32), success,
+                         {"success": success}, {**state.info, "step": t})
+
+    def instruction(self, state):
+        return [f"Open the drawer under the {'sink' if s % 2 else 'stove'}." for s in state.info["seed"]]
+
+
+def fake_act(state, key):
+    return np.tile(state.obs["state"][:, :12], 1) * 0.5
+
+
+def _episodes(root):
+    return [json.loads(line) for line in (root / "meta/episodes.jsonl").read_text().splitlines()]
+
+
+def test_collect_keeps_successes_and_resumes_without_duplicates(tmp_path):
+    env = FakeEnv()
+    s1 = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=5, resolution=16,
+                              seed=0, progress=False)
+    root = tmp_path / "OpenDrawer"
+    assert s1["episodes"] == 5 and s1["new_episodes"] == 5 and s1["worlds"] >= 5
+    ds = LeRobotDataset(root)
+    ds.validate(videos=True)
+    train = load_paraphrases()["OpenDrawer"]
+    for i, row in enumerate(ds.episodes):
+        side = "sink" if "sink" in row["env_instruction"] else "stove"
+        phrase = train.train[row["paraphrase_index"]]
+        assert row["tasks"] == [train.fill(phrase, side)] and row["task_name"] == "OpenDrawer"
+        low = ds.read_lowdim(i, ("next.done",))
+        # kept episodes end with the step that reached success; length = the world's goal
+        assert low["next.done"].tolist() == [False] * (row["length"] - 1) + [True]
+        assert low["observation.state"][:, 15].tolist() == list(range(row["length"]))
+    assert (root / "meta/stats.json").is_file()
+
+    s2 = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=9, resolution=16,
+                              seed=0, progress=False)
+    assert s2["episodes"] == 9 and s2["new_episodes"] == 4
+    rows = _episodes(root)
+    assert [r["episode_index"] for r in rows] == list(range(9))
+    keys = {(r["batch"], r["world"]) for r in rows}
+    assert len(keys) == 9
+    ds = LeRobotDataset(root)
+    firsts = {ds.read_lowdim(i)["observation.state"][0].tobytes() for i in range(9)}
+    assert len(firsts) == 9  # no episode content repeated across runs
+    with DataLoader(root, batch_size=4, horizon=3) as dl:
+        b = next(dl)
+        assert b["images"].shape == (4, 2, 16, 16, 3)
+        assert all(text in ds.tasks.values() for text in b["instruction"])
+
+
+def test_crash_mid_batch_then_resume(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        collect.collect_task("OpenDrawer", FakeEnv(crash_at_call=17), fake_act, tmp_path,
+                             episodes=6, resolution=16, progress=False)
+    root = tmp_path / "OpenDrawer"
+    done_before = len(_episodes(root))
+    s = collect.collect_task("OpenDrawer", FakeEnv(), fake_act, tmp_path, episodes=6,
+                             resolution=16, progress=False)
+    assert s["episodes"] == 6 and s["new_episodes"] == 6 - done_before
+    ds = LeRobotDataset(root)
+    ds.validate(videos=True)
+    assert len({(r["batch"], r["world"]) for r in ds.episodes}) == 6
+    assert not any((root / ".tmp").glob("*")) if (root / ".tmp").exists() else True
+
+
+def test_patience_drops_stragglers(tmp_path):
+    env = FakeEnv(goals=[3, 4, 3, 50])
+    s = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=10, resolution=16,
+                             progress=False, patience=1.5, max_batches=1)
+    assert s["episodes"] == 3 and env.calls == 7  # stops once step 7 > 1.5 x longest kept (4)
+    env = FakeEnv(goals=[3, 4, 3, 50])
+    collect.collect_task("OpenDrawer", env, fake_act, tmp_path / "b", episodes=10, resolution=16,
+                         progress=False, patience=0, max_batches=1)
+    assert env.calls == FakeEnv.horizon
+    env = FakeEnv(goals=[3, 4, 3, 50])  # the batch also ends once enough episodes are kept
+    collect.collect_task("OpenDrawer", env, fake_act, tmp_path / "c", episodes=2, resolution=16,
+                         progress=False, patience=0)
+    assert env.calls == 3
+
+
+def test_cli_runs_all_tasks_of_the_registry(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(envs, "TASKS", {"OpenDrawer": object, "CloseFridge": object}, raising=False)
+    monkeypatch.setattr(envs, "make", lambda task, **kw: FakeEnv(kw["num_worlds"], kw["resolution"]),
+                        raising=False)
+
+    class Expert:
+        act = staticmethod(fake_act)
+    monkeypatch.setattr(envs, "expert", lambda task: Expert(), raising=False)
+    monkeypatch.setattr(jax, "jit", lambda f: f)
+    assert collect.main(["--tasks", "all", "--episodes", "3", "--out", str(tmp_path),
+                         "--resolution", "16", "--num-worlds", "4"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert [x["task"] for x in lines[:2]] == ["OpenDrawer", "CloseFridge"]
+    assert lines[-1]["new_episodes"] == 6
+    fridge = LeRobotDataset(tmp_path / "CloseFridge")
+    assert set(fridge.tasks.values()) - {"CloseFridge"} <= set(load_paraphrases()["CloseFridge"].train)
+    with pytest.raises(SystemExit):
+        collect.main(["--tasks", "NoSuchTask", "--out", str(tmp_path)])

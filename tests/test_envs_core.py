@@ -1,0 +1,127 @@
+"""Kitchen env API: shapes, rendering, jit'd reset/step, experts on a few seeds (all tasks).
+
+One mixed-task env (one world per task, 32 px) is compiled once for the whole module.
+"""
+import numpy as np
+import pytest
+
+import envs
+import jax
+import jax.numpy as jp
+
+RES = 32
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make(sorted(envs.TASKS), num_worlds=len(envs.TASKS), resolution=RES, render=True)
+
+
+@pytest.fixture(scope="module")
+def state0(env):
+    return env.reset(jax.random.PRNGKey(0))
+
+
+def test_registry_and_categories():
+    names = [t for ts in envs.CATEGORIES.values() for t in ts]
+    assert len(names) == 18 and len(set(names)) == 18
+    assert len(envs.CATEGORIES) == 8
+    assert set(envs.TASKS) <= set(names)
+    for name, cls in envs.TASKS.items():
+        assert name in envs.CATEGORIES[cls.category]
+        assert envs.default_config(name)["horizon"] == cls.horizon
+    with pytest.raises(ValueError, match="not implemented"):
+        envs.make("CloseFridge")
+    with pytest.raises(ValueError, match="unknown"):
+        envs.make("Nope")
+    with pytest.raises(ValueError, match="overrides"):
+        envs.make("OpenDrawer", bogus=1)
+
+
+def test_reset_shapes(env, state0):
+    n = env.num_worlds
+    assert state0.obs["images"].shape == (n, 2, RES, RES, 3)
+    assert state0.obs["images"].dtype == jp.uint8
+    assert state0.obs["state"].shape == (n, 16) and state0.obs["state"].dtype == jp.float32
+    assert state0.metrics["success"].shape == (n,)
+    assert not bool(state0.metrics["success"].any())
+    assert state0.info["task_id"].dtype == jp.int32
+    instr = env.instruction(state0)
+    assert len(instr) == n and all(isinstance(s, str) and len(s) > 5 for s in instr)
+    q = state0.obs["state"][:, 3:7]
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(q), axis=1), 1.0, atol=1e-4)
+
+
+def test_images_nontrivial(state0):
+    img = np.asarray(state0.obs["images"]).astype(np.float32)
+    std = img.reshape(img.shape[0], 2, -1).std(-1)
+    assert (std > 5.0).all(), std
+
+
+def test_step_and_wrist_view_changes(env, state0):
+    a = jp.zeros((env.num_worlds, 12)).at[:, 7].set(-1.0).at[:, 5].set(0.6)  # ee down + forward
+    s = state0
+    for _ in range(4):
+        s = env.step(s, a)
+    assert s.obs["images"].shape == state0.obs["images"].shape
+    assert int(s.info["step"][0]) == 4
+    ee0, ee1 = np.asarray(state0.obs["state"][:, 7:10]), np.asarray(s.obs["state"][:, 7:10])
+    assert (ee1[:, 2] < ee0[:, 2] - 0.05).all()
+    w0 = np.asarray(state0.obs["images"][:, 1]).astype(np.float32)
+    w1 = np.asarray(s.obs["images"][:, 1]).astype(np.float32)
+    assert (np.abs(w1 - w0).mean(axis=(1, 2, 3)) > 2.0).all()
+    assert not bool(jp.isnan(s.obs["state"]).any())
+    with pytest.raises(ValueError, match="action"):
+        env.step(s, jp.zeros((env.num_worlds, 11)))
+
+
+def test_base_mode_moves_base(env, state0):
+    a = jp.zeros((env.num_worlds, 12)).at[:, 4].set(1.0).at[:, 0].set(0.5)
+    s = state0
+    for _ in range(4):
+        s = env.step_physics(s, a)
+    moved = np.asarray(s.obs["state"][:, :2] - state0.obs["state"][:, :2])
+    yaw = np.asarray(s.data.qpos[:, env.ids.base_q[2]])
+    fwd = moved[:, 0] * np.cos(yaw) + moved[:, 1] * np.sin(yaw)
+    assert (fwd > 0.03).all(), fwd
+
+
+@pytest.mark.parametrize("key", [1, 3])
+def test_experts_succeed_few_seeds(env, key):
+    """Every task's expert succeeds within 220 steps on the seeds of two resets (no NaN)."""
+    ex = envs.expert(env)
+    s = env.reset(jax.random.PRNGKey(key))
+    rng = jax.random.PRNGKey(key + 1)
+    for _ in range(220):
+        rng, k = jax.random.split(rng)
+        s = env.step_physics(s, ex.act(s, k))
+        if bool(s.metrics["success_ever"].all()):
+            break
+    tasks = [env.tasks[t].name for t in np.asarray(s.info["task_id"])]
+    ok = dict(zip(tasks, np.asarray(s.metrics["success_ever"]).tolist()))
+    assert all(ok.values()), ok
+    assert not bool(jp.isnan(s.data.qpos).any())
+
+
+def _world_of(env, state, name):
+    names = [env.tasks[t].name for t in np.asarray(state.info["task_id"])]
+    return names.index(name)
+
+
+def test_turn_off_stove_init_and_predicate(env, state0):
+    from envs import kitchen_mjcf as km
+    from envs.tasks import turn_off_stove as tos
+    off = tos.is_off(jp.array([0.0, 0.3, -0.3, 2 * np.pi - 0.3, 0.4, -1.0, np.pi, 2 * np.pi + 0.2]))
+    assert np.asarray(off).tolist() == [True, True, True, True, False, False, False, True]
+    w = _world_of(env, state0, "TurnOffStove")
+    knob = int(state0.info["goal"][w, 1])
+    angles = np.asarray(state0.data.qpos[w, [env.ids.fix_q[f"knob{i}"] for i in range(4)]])
+    assert not bool(tos.is_off(angles[knob])), angles
+    assert all(bool(tos.is_off(a)) for i, a in enumerate(angles) if i != knob), angles
+    assert km.KNOB_NAMES[knob] in env.instruction(state0)[w]
+
+
+def test_open_cabinet_and_drawer_start_closed(env, state0):
+    for name, joint, limit in (("OpenCabinet", "cab_door", 0.05), ("OpenDrawer", "drawer", 0.05)):
+        w = _world_of(env, state0, name)
+        assert 0.0 <= float(state0.data.qpos[w, env.ids.fix_q[joint]]) <= limit + 1e-6

@@ -1,0 +1,78 @@
+"""Checkpoint -> PolicyFn (params only) -> compiled rollout, on the counter env of test_evaluate_rollout."""
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from dem_jax.evaluation import Rollout, load_policy, make_training_evaluator
+from dem_jax.training.checkpointing import Checkpointer
+from dem_jax.training.config_loader import config_to_json_dict, load_config
+from dem_jax.training.model import build_train_model
+from test_evaluate_rollout import TASK, CounterEnv, _cache_with
+
+ACTION_MEAN, ACTION_STD = 5.0, 1e-3
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A dem.py:test model (language "none", MeanFlow head, chunk 4) saved as a training checkpoint."""
+    config = load_config("dem.py:test", ["model.language=none"])
+    stats = {"observation.state": {"mean": [0.0] * 16, "std": [1.0] * 16},
+             "action": {"mean": [ACTION_MEAN] * 12, "std": [ACTION_STD] * 12}}
+    model = build_train_model(config, stats, ["open the drawer"], jax.random.PRNGKey(0))
+    workdir = tmp_path_factory.mktemp("run")
+    ckpt = Checkpointer(workdir / "checkpoints", every=1, keep=1, keep_best=0, async_save=False)
+    ckpt.save(3, model.params, {"count": np.int32(0)}, jax.random.key(0), {}, config_to_json_dict(config),
+              model.norm_stats)
+    ckpt.close()
+    return config, model, workdir
+
+
+def test_load_policy_restores_params_and_unnormalises(run):
+    config, model, workdir = run
+    pol = load_policy(workdir)
+    assert pol.chunk == 4 and pol.default_replan == 2 and pol.needs_images
+    for a, b in zip(jax.tree.leaves(pol.params), jax.tree.leaves(model.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    env = CounterEnv([1e9, 1e9], horizon=3)
+    state = env.reset(jax.random.PRNGKey(0))
+    lang = pol.encode(["Open the drawer.", "Pull the drawer open."])
+    act = jax.jit(pol.act)
+    a1 = np.asarray(act(pol.params, state, lang, jax.random.PRNGKey(1)))
+    a2 = np.asarray(act(pol.params, state, lang, jax.random.PRNGKey(1)))
+    a3 = np.asarray(act(pol.params, state, lang, jax.random.PRNGKey(2)))
+    assert a1.shape == (2, 4, 12) and np.isfinite(a1).all()
+    np.testing.assert_array_equal(a1, a2)
+    assert not np.allclose(a1, a3)  # MeanFlow noise
+    # The head's output layer starts at zero, so one-step MeanFlow returns the noise: raw = mean + std * eps.
+    assert abs(a1.mean() - ACTION_MEAN) < 10 * ACTION_STD and a1.std() < 10 * ACTION_STD
+
+
+def test_loaded_policy_runs_inside_the_rollout(run):
+    _, _, workdir = run
+    pol = load_policy(workdir)
+    env = CounterEnv([4.0, 1e9], horizon=5)
+    ro = Rollout(env, pol)
+    out = ro(pol.params, env.reset(jax.random.PRNGKey(0)), pol.encode(["a", "b"]), jax.random.PRNGKey(1))
+    # Actions ~5 per step: world 0 passes x >= 4 at step 1, world 1 never.
+    np.testing.assert_array_equal(out["success"], [True, False])
+    np.testing.assert_array_equal(out["length"], [1, 5])
+    assert ro.replan == 2 and len(out["policy_ms"]) == 3
+
+
+def test_training_evaluator_takes_params_per_call(run):
+    config, model, _ = run
+    with pytest.raises(ValueError, match="norm_stats"):
+        make_training_evaluator(config.eval, config=config)
+    ev = make_training_evaluator(config.eval, config=config, norm_stats=model.norm_stats)
+    env = CounterEnv([4.0, 4.0], horizon=4)
+    ev.kwargs.update(tasks=[TASK], episodes=2, num_envs=2, resolution=env.resolution)
+    ev.cache = _cache_with(env)
+    assert ev(model.params, 1)["success/OpenDrawer"] == 1.0
+    compiled = [r._compiled for r in ev.cache.rollouts.values()]
+    zero_head = jax.tree.map(jnp.zeros_like, model.params)  # new params, same program
+    m = ev(zero_head, 2)
+    assert m["success/OpenDrawer"] == 1.0 and ev.num_compiled == 1
+    assert [r._compiled for r in ev.cache.rollouts.values()] == compiled
+    assert [s for s, _ in ev.history] == [1, 2]

@@ -1,0 +1,43 @@
+"""evaluate() against the real MJX kitchen: evaluation layouts are unseen, reference policies (slow: each
+compiled MJX rollout takes ~1 min on a 2-core CPU; the default suite covers the real env through
+tests/test_evaluate_notebook.py, whose notebook asserts that its layouts come from the eval range)."""
+import numpy as np
+import pytest
+
+import envs
+from dem_jax.evaluation import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET, EvalCache, evaluate
+from dem_jax.evaluation.seeds import seed_split
+
+TASK = "OpenDrawer"
+
+
+@pytest.mark.slow
+def test_eval_layouts_come_from_the_eval_range_and_demos_from_the_demo_range():
+    cache = EvalCache()
+    kw = dict(tasks=[TASK], episodes=3, num_envs=2, resolution=32, max_steps=2, time_policy=False, log=None,
+              cache=cache)
+    r = evaluate("zero", **kw)
+    e = r["tasks"][TASK]
+    assert len(e["episode_seeds"]) == 3 and all(seed_split(s) == "eval" for s in e["episode_seeds"])
+    assert len(set(e["episode_seeds"])) == 3
+    assert e["successes"] == 0 and e["episode_length"] == [2, 2, 2]
+    assert cache.envs[(TASK, 2, 32, EVAL_SEED_OFFSET, False)].seed_offset == EVAL_SEED_OFFSET
+    # The demo collector's env (envs.make defaults) draws from the demo range.
+    assert envs.make(TASK, num_worlds=2, render=False).seed_offset == DEMO_SEED_OFFSET
+
+
+@pytest.mark.slow
+def test_expert_matches_the_suite_on_the_same_seeds_and_random_fails():
+    from envs.expert_eval import evaluate as suite_eval
+    n, steps = 8, 300
+    suite = suite_eval(TASK, seeds=n, max_steps=steps)
+    r = evaluate("expert", tasks=[TASK], episodes=n, num_envs=n, resolution=32, max_steps=steps,
+                 seed_offset=DEMO_SEED_OFFSET, time_policy=False, log=None)
+    e = r["tasks"][TASK]
+    assert all(seed_split(s) == "demo" for s in e["episode_seeds"])
+    assert abs(e["success_rate"] - suite["success"]) <= 2 / n, (e["success_rate"], suite["success"])
+    assert e["success_rate"] >= 0.75
+    rnd = evaluate("random", tasks=[TASK], episodes=n, num_envs=n, resolution=32, max_steps=steps,
+                   time_policy=False, log=None)
+    assert rnd["tasks"][TASK]["success_rate"] <= 1 / n
+    assert np.mean(rnd["tasks"][TASK]["episode_length"]) > 0.9 * steps

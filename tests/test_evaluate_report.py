@@ -1,0 +1,108 @@
+"""Table I report, binomial errors, episode videos and the demo/eval seed split (no simulator)."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+import envs
+from dem_jax.data.video import decode_video
+from dem_jax.evaluation import report, seeds
+from dem_jax.evaluation.video import compose_frames, title_bar, write_episode_video
+
+
+def _result():
+    tasks = {
+        "OpenDrawer": report.task_entry("OpenDrawer", "drawers", [1, 1, 0, 1], [10, 12, 750, 14]),
+        "TurnOnMicrowave": report.task_entry("TurnOnMicrowave", "buttons", [0, 0], [450, 450]),
+        "NavigateKitchen": report.task_entry("NavigateKitchen", "navigation", [1, 0], [40, 450]),
+    }
+    return {"policy": "p", "config": {"episodes": 4}, "tasks": tasks, **report.summarize(tasks, envs.CATEGORIES),
+            "totals": {}}
+
+
+def test_binomial_stderr():
+    assert report.binomial_stderr(3, 4) == pytest.approx(math.sqrt(0.75 * 0.25 / 4))
+    assert report.binomial_stderr(0, 10) == 0.0
+    with pytest.raises(ValueError):
+        report.binomial_stderr(5, 4)
+    with pytest.raises(ValueError):
+        report.binomial_stderr(0, 0)
+
+
+def test_task_entry_and_summary():
+    r = _result()
+    e = r["tasks"]["OpenDrawer"]
+    assert (e["successes"], e["episodes"], e["success_rate"]) == (3, 4, 0.75)
+    assert e["mean_length"] == pytest.approx(786 / 4) and e["mean_length_success"] == pytest.approx(12.0)
+    assert r["tasks"]["TurnOnMicrowave"]["mean_length_success"] is None
+    assert set(r["categories"]) == {"drawers", "buttons", "navigation"}
+    assert r["categories"]["buttons"]["success_rate"] == 0.0
+    avg = r["average"]
+    assert avg["success_rate"] == pytest.approx((0.75 + 0.0 + 0.5) / 3)  # mean of task rates, not pooled
+    assert avg["stderr"] == pytest.approx(math.sqrt(0.75 * 0.25 / 4 + 0.5 * 0.5 / 2) / 3)
+    with pytest.raises(ValueError, match="no category"):
+        report.category_of("Juggle", envs.CATEGORIES)
+
+
+def test_pooled_category():
+    t = {"A": report.task_entry("A", "x", [1, 1], [1, 1]), "B": report.task_entry("B", "x", [0, 0, 0, 1], [1] * 4)}
+    s = report.summarize(t, {"x": ("A", "B"), "y": ("C",)})
+    assert s["categories"]["x"]["successes"] == 3 and s["categories"]["x"]["episodes"] == 6
+    assert "y" not in s["categories"]
+
+
+def test_markdown_table_layout(tmp_path):
+    r = _result()
+    md = report.table_markdown([r, dict(r, policy="q")], envs.CATEGORIES)
+    lines = md.splitlines()
+    assert lines[0] == "| Policy | " + " | ".join(envs.CATEGORIES) + " | Average |"
+    assert len(lines) == 4 and lines[2].startswith("| p |") and lines[3].startswith("| q |")
+    cells = [c.strip() for c in lines[2].split("|")[1:-1]]
+    cols = ["Policy"] + list(envs.CATEGORIES) + ["Average"]
+    row = dict(zip(cols, cells))
+    assert row["drawers"] == "75.0 ± 21.7 (3/4)" and row["doors"] == "–"
+    paths = report.write_reports(r, tmp_path, envs.CATEGORIES)
+    loaded = json.loads(paths["json"].read_text())
+    assert loaded["tasks"]["OpenDrawer"]["successes"] == 3
+    text = paths["markdown"].read_text()
+    assert "## Per task" in text and "| OpenDrawer | drawers | 75.0 ± 21.7 (3/4) |" in text
+
+
+def test_video_composition_and_mp4(tmp_path):
+    t, s = 5, 32
+    frames = np.zeros((t, 2, s, s, 3), np.uint8)
+    frames[:, 0, ..., 0] = 200  # scene red, wrist green
+    frames[:, 1, ..., 1] = 200
+    out = compose_frames(frames, "Open the drawer under the sink.", min_width=256)
+    bar = title_bar("Open the drawer under the sink.", 256)
+    assert out.shape == (t, bar.shape[0] + 128, 256, 3)
+    body = out[:, bar.shape[0]:]
+    assert (body[:, :, :128, 0] == 200).all() and (body[:, :, 128:, 1] == 200).all()
+    assert bar.std() > 0  # the caption drew something
+    path = write_episode_video(tmp_path / "ep.mp4", frames, "Open the drawer under the sink.")
+    video = decode_video(path)
+    assert video.shape[0] == t and video.shape[2] >= 512
+    with pytest.raises(ValueError, match="uint8"):
+        compose_frames(frames.astype(np.float32), "x")
+
+
+def test_seed_ranges_are_disjoint_and_demo_default():
+    assert set(range(0, 10)) <= set(seeds.DEMO_SEEDS[:10])
+    assert seeds.DEMO_SEEDS.stop <= seeds.EVAL_SEEDS.start or seeds.EVAL_SEEDS.stop <= seeds.DEMO_SEEDS.start
+    assert seeds.EVAL_SEEDS.stop - 1 <= 2 ** 31 - 1  # int32 seeds
+    assert seeds.seed_split(0) == "demo" and seeds.seed_split(2 ** 30) == "eval"
+    with pytest.raises(ValueError):
+        seeds.seed_split(-1)
+    # envs.collect builds its envs with the envs.make default seed_offset: the demo range.
+    for task in envs.TASKS:
+        assert envs.default_config(task)["seed_offset"] == seeds.DEMO_SEED_OFFSET
+
+
+def test_cli_reports_bad_tasks_and_needs_a_source(capsys):
+    import evaluate as cli
+    with pytest.raises(SystemExit, match="unknown or unimplemented tasks"):
+        cli.main(["--policy", "zero", "--tasks", "NoSuchTask", "--out", "/nonexistent/never_written"])
+    with pytest.raises(SystemExit):
+        cli.main(["--tasks", "OpenDrawer"])  # neither --checkpoint nor --policy
+    assert "one of the arguments --checkpoint --policy is required" in capsys.readouterr().err
