@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from dem_jax.checkpoints.hf import Rule, dense_rules, norm_rules
+from dem_jax.language.tokenizer import check_ids
 
 _ACTS = {"gelu": False, "gelu_new": True, "gelu_pytorch_tanh": True}
 
@@ -88,11 +89,7 @@ class Bert(nn.Module):
     @nn.compact
     def __call__(self, ids, mask=None):
         c = self.config
-        if ids.ndim != 2:
-            raise ValueError(f"ids must be [B, L], got shape {ids.shape}")
-        if ids.shape[1] > c.max_position_embeddings:
-            raise ValueError(f"sequence length {ids.shape[1]} exceeds {c.max_position_embeddings}")
-        mask = jnp.ones(ids.shape, bool) if mask is None else mask.astype(bool)
+        mask = check_ids(ids, mask, c.max_position_embeddings)
         emb = lambda n, v: nn.Embed(v, c.hidden_size, embedding_init=nn.initializers.normal(0.02), name=n)
         x = emb("word_embeddings", c.vocab_size)(ids)
         x = x + emb("position_embeddings", c.max_position_embeddings)(jnp.arange(ids.shape[1]))[None]

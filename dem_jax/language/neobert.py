@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from dem_jax.checkpoints.hf import Rule, dense_rules
+from dem_jax.language.tokenizer import check_ids
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,11 +126,7 @@ class NeoBERT(nn.Module):
     @nn.compact
     def __call__(self, ids, mask=None):
         c = self.config
-        if ids.ndim != 2:
-            raise ValueError(f"ids must be [B, L], got shape {ids.shape}")
-        if ids.shape[1] > c.max_length:
-            raise ValueError(f"sequence length {ids.shape[1]} exceeds max_length {c.max_length}")
-        mask = jnp.ones(ids.shape, bool) if mask is None else mask.astype(bool)
+        mask = check_ids(ids, mask, c.max_length)
         x = nn.Embed(c.vocab_size, c.hidden_size, embedding_init=nn.initializers.normal(0.02),
                      name="encoder")(ids).astype(self.dtype)
         cos, sin = rope_freqs(ids.shape[1], c.head_dim, c.rope_theta)

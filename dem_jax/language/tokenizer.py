@@ -66,3 +66,13 @@ def tokenize(tok, texts: Sequence[str], max_tokens: int = MAX_TOKENS) -> tuple[n
     ids = np.asarray(enc["input_ids"], np.int32)
     mask = np.asarray(enc["attention_mask"], bool)
     return ids, mask
+
+
+def check_ids(ids, mask, max_length: int):
+    """Validate encoder inputs ``ids [B, L]`` (L <= ``max_length``); -> ``mask`` as bool (all-True if None)."""
+    import jax.numpy as jnp
+    if ids.ndim != 2:
+        raise ValueError(f"ids must be [B, L], got shape {ids.shape}")
+    if ids.shape[1] > max_length:
+        raise ValueError(f"sequence length {ids.shape[1]} exceeds max_length {max_length}")
+    return jnp.ones(ids.shape, bool) if mask is None else mask.astype(bool)

@@ -12,6 +12,8 @@ A task subclasses `Task` and implements:
 """
 from __future__ import annotations
 
+import abc
+
 import jax
 import jax.numpy as jp
 
@@ -24,7 +26,9 @@ GOAL_DIM = 8
 DOWN = jp.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
-class Task:
+class Task(abc.ABC):
+    """One task: its name, category, horizon [control steps], templates, init, success and expert."""
+
     name = ""
     category = ""
     horizon = 450
@@ -36,14 +40,17 @@ class Task:
     def latch(self, ctx, d, info):
         return info["latch"]
 
+    @abc.abstractmethod
     def init(self, ctx, rng, layout, qpos0):
-        raise NotImplementedError(f"{type(self).__name__}.init")
+        """See the module docstring."""
 
+    @abc.abstractmethod
     def success(self, ctx, d, info):
-        raise NotImplementedError(f"{type(self).__name__}.success")
+        """See the module docstring."""
 
+    @abc.abstractmethod
     def expert(self, ctx, d, info, rng):
-        raise NotImplementedError(f"{type(self).__name__}.expert")
+        """See the module docstring."""
 
 
 def place_robot(ctx, qpos, x, y, yaw, torso=0.0, arm=robot.ARM_HOME):
