@@ -1,6 +1,6 @@
 """Scripted-expert success table: `python -m envs.expert_eval --tasks OpenDrawer,... --seeds 200`.
 
-Per task: N randomised kitchens (one batch), success false at reset, expert rollout until every
+Per task: N randomised kitchens (batches of `--batch` worlds), success false at reset, expert rollout until every
 world has succeeded or `--max-steps` / the task horizon; prints success rate, NaN check, steps.
 Physics only (render off): the predicates use privileged state.
 """
@@ -15,26 +15,38 @@ import jax.numpy as jp
 import numpy as np
 
 
-def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0) -> dict:
-    env = envs.make(task, num_worlds=seeds, render=False)
+def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | None = None) -> dict:
+    """Expert success over ``seeds`` kitchens, run as batches of ``batch`` worlds (default: one batch).
+
+    Batch b resets with ``PRNGKey(seed + 2b)`` and draws expert noise from ``PRNGKey(seed + 2b + 1)``,
+    the key chain ``evaluate.py --policy expert --num-envs <batch>`` uses. Keep ``batch`` small (16) on
+    CPU: XLA:CPU has been seen to stall in its thread pool on 32-200-world steps.
+    """
+    batch = min(batch or seeds, seeds)
+    if seeds % batch:
+        raise ValueError(f"--seeds {seeds} must be a multiple of --batch {batch}")
+    env = envs.make(task, num_worlds=batch, render=False)
     ex = envs.expert(env)
     t0 = time.time()
-    s = env.reset(jax.random.PRNGKey(seed))
-    succ_reset = np.asarray(s.metrics["success"])
-    rng = jax.random.PRNGKey(seed + 1)
+    succ, succ_reset, nan, used = [], [], False, 0
     steps = min(max_steps, env.horizon)
-    nan = False
-    for i in range(steps):
-        rng, k = jax.random.split(rng)
-        s = env.step_physics(s, ex.act(s, k))
-        if i % 25 == 0:
-            nan |= bool(jp.isnan(s.data.qpos).any())
-            if bool(s.metrics["success_ever"].all()):
-                break
-    nan |= bool(jp.isnan(s.data.qpos).any())
-    return dict(task=task, n=seeds, success=float(np.asarray(s.metrics["success_ever"]).mean()),
-                success_at_reset=float(succ_reset.mean()), nan=nan, steps=i + 1,
-                seconds=time.time() - t0)
+    for b in range(seeds // batch):
+        s = env.reset(jax.random.PRNGKey(seed + 2 * b))
+        succ_reset.append(np.asarray(s.metrics["success"]))
+        rng = jax.random.PRNGKey(seed + 2 * b + 1)
+        for i in range(steps):
+            rng, k = jax.random.split(rng)
+            s = env.step_physics(s, ex.act(s, k))
+            if i % 25 == 0:
+                nan |= bool(jp.isnan(s.data.qpos).any())
+                if bool(s.metrics["success_ever"].all()):
+                    break
+        nan |= bool(jp.isnan(s.data.qpos).any())
+        succ.append(np.asarray(s.metrics["success_ever"]))
+        used = max(used, i + 1)
+    succ, succ_reset = np.concatenate(succ), np.concatenate(succ_reset)
+    return dict(task=task, n=seeds, success=float(succ.mean()), success_at_reset=float(succ_reset.mean()),
+                nan=nan, steps=used, seconds=time.time() - t0)
 
 
 def main():
@@ -43,11 +55,12 @@ def main():
     p.add_argument("--seeds", type=int, default=200)
     p.add_argument("--max-steps", type=int, default=400)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=16, help="worlds per batch (seeds must be a multiple)")
     a = p.parse_args()
     print("| task | category | worlds | expert success | success at reset | NaN | steps | s |")
     print("|---|---|---|---|---|---|---|---|")
     for t in a.tasks.split(","):
-        r = evaluate(t, a.seeds, a.max_steps, a.seed)
+        r = evaluate(t, a.seeds, a.max_steps, a.seed, a.batch)
         print(f"| {t} | {envs.TASKS[t].category} | {r['n']} | {r['success']:.3f} | "
               f"{r['success_at_reset']:.3f} | {r['nan']} | {r['steps']} | {r['seconds']:.0f} |",
               flush=True)
