@@ -12,3 +12,19 @@ def test_expert_success_200_seeds(task):
     assert r["success_at_reset"] <= 0.01, r
     assert not r["nan"], r
     assert r["success"] >= 0.95, r
+
+
+@pytest.mark.slow
+def test_random_actions_rarely_succeed():
+    """Uniform random actions over a full horizon succeed on <= 1/16 of the worlds of every task (one batch of 16
+    per task): the success predicates are not met by flailing, so ``evaluate.py --policy random`` stays near 0."""
+    import jax
+
+    for task in sorted(envs.TASKS):
+        env = envs.make(task, num_worlds=16, render=False)
+        s = env.reset(jax.random.PRNGKey(7))
+        rng = jax.random.PRNGKey(8)
+        for _ in range(env.horizon):
+            rng, k = jax.random.split(rng)
+            s = env.step_physics(s, jax.random.uniform(k, (16, 12), minval=-1.0, maxval=1.0))
+        assert int(s.metrics["success_ever"].sum()) <= 1, task

@@ -4,7 +4,8 @@ Success (RoboCasa): mug within 0.04 m (xy) and 0.10 m (z) of the receptacle site
 and the gripper far (ee > 0.25 m from the mug). The mug starts on the counter beside the machine
 (either side, random yaw); the robot stands between the mug and the machine.
 Expert (`envs.tasks.pick_place.expert`): grasp the mug body from above, lift over the tray lip,
-carry above the site, lower, release, retreat up and back.
+carry above the site, lower to 4 mm above the tray, wait until the mug is still (a tall mug let go
+while swinging tips over), release, retreat up and back.
 goal: see `envs.tasks.pick_place` ([0] gain, [1:4] initial mug centre, [4] grasp yaw,
 [5:7] place xy = site xy, [7] noise).
 """
@@ -17,7 +18,9 @@ from envs import kitchen_mjcf as km
 from envs.tasks import base, pick_place
 
 TRAY_Z = km.COUNTER_Z + 0.012                 # drip tray top (m)
-PLACE_Z = TRAY_Z + km.MUG_HALF[2] + 0.01      # mug centre at release (m)
+PLACE_Z = TRAY_Z + km.MUG_HALF[2] + 0.004     # mug centre at release (m): bottom 4 mm above the tray
+PLACE_TOL = (0.02, 0.008)                     # release within 20 mm (xy) / 8 mm (z) of the place point
+SETTLE = 0.05                                 # ... and once the mug moves slower than this (m/s)
 CARRY_Z = TRAY_Z + km.MUG_HALF[2] + 0.05      # mug centre while carrying (m)
 RETREAT = jp.array([-0.26, 0.0, 0.14])
 
@@ -60,4 +63,4 @@ class CoffeeSetupMug(base.Task):
 
     def expert(self, ctx, d, info, rng):
         return pick_place.expert(ctx, d, info, rng, "mug", PLACE_Z, CARRY_Z, 0.0, RETREAT,
-                                 mug_at_site(ctx, d))
+                                 mug_at_site(ctx, d), PLACE_TOL, SETTLE)

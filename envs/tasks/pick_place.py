@@ -65,13 +65,17 @@ def make_goal(rng, obj_pos, obj_yaw, robot_yaw, place_xy):
     return g.at[7].set(base.uniform(k[1], 0.02, 0.05))
 
 
-def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset, in_target):
+def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset, in_target,
+           place_tol=(0.02, 0.02), settle_speed=None):
     """12-D arm-mode action of the pick-and-place expert for object `body`.
 
     place_z: object-centre height to release at (m); carry_z: object-centre height while
     carrying (m); pitch: gripper pitch while carrying (rad, 0 = pointing down);
     retreat_offset [3]: ee retreat point relative to the place point (m, world);
-    in_target: bool, the object is where the task wants it (once released it is left there).
+    in_target: bool, the object is where the task wants it (once released it is left there);
+    place_tol: (xy, z) distance of the object centre from the place point that allows the release (m);
+    settle_speed: if set, the release also waits until the object moves slower than this (m/s), so
+    tall objects (the mug) are not let go while still swinging and tip over.
     """
     goal = info["goal"]
     gain, obj0, yaw_g, noise = goal[0], goal[1:4], goal[4], goal[7]
@@ -88,7 +92,12 @@ def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset
     in_hand = jp.linalg.norm(obj - pos) < HOLD_DIST
     gripping = in_hand & (gap > 0.01) & (gap < OPEN_GAP)
     held = gripping & ((fvel < 0.02) | (obj[2] > obj0[2] + 0.01))
-    at_place = (jp.linalg.norm((obj - place)[:2]) < 0.02) & (jp.abs(obj[2] - place[2]) < 0.02)
+    at_place = ((jp.linalg.norm((obj - place)[:2]) < place_tol[0])
+                & (jp.abs(obj[2] - place[2]) < place_tol[1]))
+    if settle_speed is not None:
+        bid = ctx.ids.body[body]
+        vdof = int(ctx.mjm.jnt_dofadr[int(ctx.mjm.body_jntadr[bid])])
+        at_place = at_place & (jp.linalg.norm(d.qvel[vdof:vdof + 3]) < settle_speed)
     is_open = gap > OPEN_GAP
     released = at_place | (is_open & (in_target | ((jp.linalg.norm(obj[:2] - place[:2]) < 0.05)
                                                    & (jp.abs(obj[2] - place[2]) < 0.06))))
@@ -102,8 +111,13 @@ def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset
     near = jp.linalg.norm(pos - grasp) < NEAR
 
     # Carry (object-centre targets converted to ee targets by the measured offset).
-    lifted = obj[2] > carry_z - 0.015
-    over = jp.linalg.norm((obj - place)[:2]) < 0.02
+    # Lifted: at carry height, or already carried away from where it lay (lowering onto the place point
+    # must not send the target back to the start).
+    lifted = (obj[2] > carry_z - 0.015) | (jp.linalg.norm((obj - obj0)[:2]) > 0.04)
+    # Lower once over the place point; once lowering, keep lowering unless the object drifts > 4 cm off
+    # (no up-and-down hunting around the 2 cm gate).
+    xy_err = jp.linalg.norm((obj - place)[:2])
+    over = (xy_err < 0.02) | ((xy_err < 0.04) & (obj[2] < carry_z - 0.01))
     t_obj = jp.where(lifted, jp.where(over, place, place.at[2].set(carry_z)),
                      jp.concatenate([obj0[:2], jp.asarray(carry_z)[None]]))
     t_carry = pos + (t_obj - obj)

@@ -17,6 +17,9 @@ from envs.tasks import base
 
 FACE_OFFSET = jp.array([-0.014, 0.0, 0.0])   # button front face relative to its body (m)
 PRESSED = 0.006                              # m of travel that counts as pressed
+GAIN = (0.30, 0.45)                          # expert ee gain range (higher gains ring around the pre-press point)
+NOISE = 0.02                                 # expert action noise scale
+PUSH = 0.05                                  # press target beyond the button face (m): pushes past the 6 mm mark
 
 
 def button_pos(ctx, d):
@@ -32,11 +35,11 @@ class TurnOnMicrowave(base.Task):
     def init(self, ctx, rng, layout, qpos0):
         k = jax.random.split(rng, 6)
         my = layout["fixture_y"][km.COUNTER_FIXTURES.index("microwave")]
-        qpos = base.place_robot(ctx, qpos0, base.uniform(k[0], -0.05, 0.02),
+        qpos = base.place_robot(ctx, qpos0, base.uniform(k[0], -0.20, -0.12),
                                 my + 0.17 + base.uniform(k[1], -0.08, 0.08),
                                 base.uniform(k[2], -0.06, 0.06), torso=base.uniform(k[3], 0.0, 0.05))
         qpos = base.park_objects(ctx, qpos, layout, k[4])
-        goal = jp.zeros(base.GOAL_DIM).at[0].set(base.uniform(k[5], 0.5, 0.8)).at[1].set(0.03)
+        goal = jp.zeros(base.GOAL_DIM).at[0].set(base.uniform(k[5], *GAIN)).at[1].set(PUSH)
         return qpos, goal, jp.int32(0)
 
     def latch(self, ctx, d, info):
@@ -53,8 +56,11 @@ class TurnOnMicrowave(base.Task):
         pos, _ = ik.ee_pose(d, ctx.ids)
         mat = base.rz(base.base_yaw(ctx, d)) @ base.DOWN
         pre = face + jp.array([-0.08, 0.0, 0.0])
-        aligned = jp.linalg.norm((pos - pre)[1:]) < 0.012
+        # Push once level with the button (1.5 cm); keep pushing while within 3 cm once past the pre point
+        # (no flicker between the two targets).
+        yz = jp.linalg.norm((pos - pre)[1:])
+        aligned = (yz < 0.015) | ((pos[0] > pre[0] + 0.01) & (yz < 0.03))
         press = face + jp.array([depth, 0.0, 0.0])
         retreat = face + jp.array([-0.25, 0.0, 0.05])
         target = jp.where(info["latch"], retreat, jp.where(aligned, press, pre))
-        return base.ee_action(ctx, d, target, mat, jp.bool_(True), gain, rng, 0.05)
+        return base.ee_action(ctx, d, target, mat, jp.bool_(True), gain, rng, NOISE)

@@ -17,6 +17,10 @@ from envs.tasks import base
 PIVOT_LOCAL = jp.array([0.92, 0.17, 0.955 - km.COUNTER_Z])  # in the sink body frame (m)
 RADIUS = 0.12        # contact radius on the lever (m)
 SIDE = 0.028         # lever half width + finger half width (m)
+GAIN = (0.30, 0.45)  # expert ee gain range (higher gains ring: each delta lands on servo targets that lag)
+NOISE = 0.02         # expert action noise scale
+LATERAL = 0.03       # descend onto the lever once within this of the contact point (xy, m); the arm
+                     # ends ~2.5 cm short of it when the robot stands furthest back
 
 
 def lever_angle(ctx, d):
@@ -37,7 +41,7 @@ class TurnOnSinkFaucet(base.Task):
                                 base.uniform(k[2], -0.06, 0.06))
         qpos = qpos.at[ctx.ids.fix_q["faucet_handle"]].set(base.uniform(k[3], 0.0, 0.15))
         qpos = base.park_objects(ctx, qpos, layout, k[4])
-        goal = jp.zeros(base.GOAL_DIM).at[0].set(base.uniform(k[5], 0.5, 0.8)).at[1].set(0.85)
+        goal = jp.zeros(base.GOAL_DIM).at[0].set(base.uniform(k[5], *GAIN)).at[1].set(0.85)
         return qpos, goal, jp.int32(0)
 
     def success(self, ctx, d, info):
@@ -60,7 +64,7 @@ class TurnOnSinkFaucet(base.Task):
         low = pos[2] < contact[2] + 0.02
         done = th >= final
         push = point(jp.minimum(th + 0.35, final + 0.1), SIDE - 0.01)
-        target = jp.where(lateral > 0.02, jp.where(low, pos + jp.array([0, 0, 0.05]), above),
+        target = jp.where(lateral > LATERAL, jp.where(low, pos + jp.array([0, 0, 0.05]), above),
                           jp.where(low, push, contact))
         target = jp.where(done, point(th, SIDE + 0.04) + jp.array([0.0, 0.0, 0.12]), target)
-        return base.ee_action(ctx, d, target, mat, jp.bool_(True), gain, rng, 0.05)
+        return base.ee_action(ctx, d, target, mat, jp.bool_(True), gain, rng, NOISE)
