@@ -16,10 +16,14 @@ def test_expert_success_200_seeds(task):
 
 @pytest.mark.slow
 def test_random_actions_rarely_succeed():
-    """Uniform random actions over a full horizon succeed on <= 1/16 of the worlds of every task (one batch of 16
-    per task): the success predicates are not met by flailing, so ``evaluate.py --policy random`` stays near 0."""
+    """Uniform random actions over a full horizon succeed on <= 2/16 worlds of every task (one batch of 16 each).
+
+    A guard against success predicates that flailing meets often, not a fine measurement: measured random rates
+    are 0-3 % (96 microwave episodes: 3 wins, random base drift parking the gripper on the button; faucet 1/32).
+    """
     import jax
 
+    wins = {}
     for task in sorted(envs.TASKS):
         env = envs.make(task, num_worlds=16, render=False)
         s = env.reset(jax.random.PRNGKey(7))
@@ -27,4 +31,5 @@ def test_random_actions_rarely_succeed():
         for _ in range(env.horizon):
             rng, k = jax.random.split(rng)
             s = env.step_physics(s, jax.random.uniform(k, (16, 12), minval=-1.0, maxval=1.0))
-        assert int(s.metrics["success_ever"].sum()) <= 1, task
+        wins[task] = int(s.metrics["success_ever"].sum())
+    assert all(n <= 2 for n in wins.values()), wins
