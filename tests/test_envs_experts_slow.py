@@ -23,13 +23,16 @@ def test_random_actions_rarely_succeed():
     """
     import jax
 
+    from dem_jax.evaluation.policies import reference_policy
+
     wins = {}
     for task in sorted(envs.TASKS):
         env = envs.make(task, num_worlds=16, render=False)
+        random_act = reference_policy("random", env).act   # the policy `evaluate.py --policy random` runs
         s = env.reset(jax.random.PRNGKey(7))
         rng = jax.random.PRNGKey(8)
         for _ in range(env.horizon):
             rng, k = jax.random.split(rng)
-            s = env.step_physics(s, jax.random.uniform(k, (16, 12), minval=-1.0, maxval=1.0))
+            s = env.step_physics(s, random_act(None, s, None, k)[:, 0])
         wins[task] = int(s.metrics["success_ever"].sum())
     assert all(n <= 2 for n in wins.values()), wins

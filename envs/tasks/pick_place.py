@@ -92,15 +92,14 @@ def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset
     in_hand = jp.linalg.norm(obj - pos) < HOLD_DIST
     gripping = in_hand & (gap > 0.01) & (gap < OPEN_GAP)
     held = gripping & ((fvel < 0.02) | (obj[2] > obj0[2] + 0.01))
-    at_place = ((jp.linalg.norm((obj - place)[:2]) < place_tol[0])
-                & (jp.abs(obj[2] - place[2]) < place_tol[1]))
+    xy_err = jp.linalg.norm((obj - place)[:2])   # object centre to place point, horizontal (m)
+    at_place = (xy_err < place_tol[0]) & (jp.abs(obj[2] - place[2]) < place_tol[1])
     if settle_speed is not None:
         bid = ctx.ids.body[body]
         vdof = int(ctx.mjm.jnt_dofadr[int(ctx.mjm.body_jntadr[bid])])
         at_place = at_place & (jp.linalg.norm(d.qvel[vdof:vdof + 3]) < settle_speed)
     is_open = gap > OPEN_GAP
-    released = at_place | (is_open & (in_target | ((jp.linalg.norm(obj[:2] - place[:2]) < 0.05)
-                                                   & (jp.abs(obj[2] - place[2]) < 0.06))))
+    released = at_place | (is_open & (in_target | ((xy_err < 0.05) & (jp.abs(obj[2] - place[2]) < 0.06))))
 
     # Approach / descend / close at the latched grasp point (current height of the object).
     grasp = jp.concatenate([obj0[:2], obj[2:3]])
@@ -116,7 +115,6 @@ def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset
     lifted = (obj[2] > carry_z - 0.015) | (jp.linalg.norm((obj - obj0)[:2]) > 0.04)
     # Lower once over the place point; once lowering, keep lowering unless the object drifts > 4 cm off
     # (no up-and-down hunting around the 2 cm gate).
-    xy_err = jp.linalg.norm((obj - place)[:2])
     over = (xy_err < 0.02) | ((xy_err < 0.04) & (obj[2] < carry_z - 0.01))
     t_obj = jp.where(lifted, jp.where(over, place, place.at[2].set(carry_z)),
                      jp.concatenate([obj0[:2], jp.asarray(carry_z)[None]]))
