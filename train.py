@@ -37,6 +37,10 @@ def main(argv):
         steps = sorted(losses)
         print(f"[train] steps {summary['start_step']} -> {summary['end_step']}: loss {losses[steps[0]]:.4f} "
               f"(step {steps[0]}) -> {losses[steps[-1]]:.4f} (step {steps[-1]}); workdir {workdir}")
+    import jax
+    stats = getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}
+    if "peak_bytes_in_use" in stats:
+        print(f"[train] peak device memory {stats['peak_bytes_in_use'] / 2**30:.2f} GiB on {jax.devices()[0].device_kind}")
 
 
 if __name__ == "__main__":

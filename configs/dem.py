@@ -45,7 +45,7 @@ def get_config(arg=None):
     c.model.freeze_vision = False   # True: no gradient, no optimizer state for the vision tower
     c.model.vision_dtype = "bfloat16"  # vision compute dtype ("bfloat16" | "float32"); params stay fp32
     c.model.language = "neobert"    # "neobert" | "minilm" | "bert" | "one_hot" | "none"
-    c.model.language_checkpoint = ""  # local/HF-cache checkpoint ("" = the kind's default)
+    c.model.language_checkpoint = ""  # local/HF-cache checkpoint ("" = the kind's default; "random": random weights)
     c.model.freeze_language = True  # True: tokens precomputed once per instruction; False: fine-tuned in-step
     c.model.head = "meanflow"       # "meanflow" | "flow_matching" | "diffusion" | "act"
     c.model.head_size = "new100m"   # "small" | "new100m" | "large" | "custom" (then head_dim/depth/heads)

@@ -94,23 +94,39 @@ def time_calls(fn, warmup: int, iters: int) -> tuple[list[float], float | None]:
     return times, power.mean_w
 
 
-def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int = 100, iters: int = 300,
-            dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
-            depthwise: str = "taps") -> list[dict]:
-    """Benchmark rows (one per mode and batch size); see the module docstring."""
+def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
+                 depthwise: str = "taps", base: Policy | None = None, fast_head: bool = True) -> Policy:
+    """The benchmark policy of ``config`` (random weights, head branches opened so every layer works).
+
+    ``per_step``: the language encoder runs inside the call. ``base``: reuse its params/encoder.
+    ``fast_head``: :attr:`PolicyConfig.fast_head` (precomputed modulations, one K|V matmul).
+    """
     cfg, lang_kw = _configs(config)
     cfg.inference_dtype, cfg.language_vocab, cfg.vision_depthwise = dtype, vocab, depthwise
-    from dem_jax.language import make_language_encoder
-    # the per-step row runs the language encoder inside the call: in the inference dtype too
-    language = make_language_encoder(cfg.language_kind, random_init=True, vocab_path=vocab,
-                                     dtype=jnp.dtype(dtype), **lang_kw)
-    base = Policy.create(cfg, jax.random.key(seed), language=language)
-    # open the zero-initialised branches so every layer does real work on non-trivial values
-    base.params["head"] = jax.tree.map(lambda x: x + 0.01, base.params["head"])
+    if base is None:
+        from dem_jax.language import make_language_encoder
+        # the per-step row runs the language encoder inside the call: in the inference dtype too
+        language = make_language_encoder(cfg.language_kind, random_init=True, vocab_path=vocab,
+                                         dtype=jnp.dtype(dtype), **lang_kw)
+        base = Policy.create(cfg, jax.random.key(seed), language=language)
+        # open the zero-initialised branches so every layer does real work on non-trivial values
+        base.params["head"] = jax.tree.map(lambda x: x + 0.01, base.params["head"])
+    cfg_m = PolicyConfig(**{**cfg.to_dict(), "language_per_step": per_step, "fast_head": fast_head})
+    return Policy(cfg_m, base.params, base.normalizers, base.language)
+
+
+def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int = 100, iters: int = 300,
+            dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
+            depthwise: str = "taps", modes: tuple[bool, ...] = (False, True), fast_head: bool = True) -> list[dict]:
+    """Benchmark rows (one per mode and batch size); see the module docstring.
+
+    ``modes``: which rows, False = cached, True = per-step.
+    """
     rows = []
-    for per_step in (False, True):
-        cfg_m = PolicyConfig(**{**cfg.to_dict(), "language_per_step": per_step})
-        pol = Policy(cfg_m, base.params, base.normalizers, language)
+    base = None
+    for per_step in modes:
+        pol = bench_policy(config, per_step, dtype, seed, vocab, depthwise, base, fast_head)
+        base, cfg = pol, pol.config
         for b in batches:
             rng = np.random.default_rng(seed)
             imgs = jax.device_put(rng.integers(0, 256, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3),
@@ -155,6 +171,8 @@ def main(argv=None) -> int:
     lat.add_argument("--vocab", default=None, help="WordPiece vocab.txt (default: MiniLM's)")
     lat.add_argument("--depthwise", choices=("conv", "taps"), default="taps",
                      help="ConvNeXt depthwise-conv implementation (same weights)")
+    lat.add_argument("--no-fast-head", action="store_true", help="generic head path (PolicyConfig.fast_head=False)")
+    lat.add_argument("--rows", choices=("both", "cached", "per-step"), default="both", help="which rows to time")
     lat.add_argument("--json", default="latency.json", help="output JSON path")
     args = ap.parse_args(argv)
     if args.iters < 1 or args.warmup < 0:
@@ -163,10 +181,13 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     config = args.config if args.config != "auto" else ("small" if dev.platform == "cpu" else "full")
-    rows = latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, depthwise=args.depthwise)
+    modes = {"both": (False, True), "cached": (False,), "per-step": (True,)}[args.rows]
+    rows = latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, depthwise=args.depthwise,
+                   modes=modes, fast_head=not args.no_fast_head)
     print(markdown(rows, device))
     with open(args.json, "w") as fh:
         json.dump({"device": device, "config": config, "dtype": args.dtype, "depthwise": args.depthwise,
+                   "fast_head": not args.no_fast_head,
                    "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}, fh, indent=2)
     print(f"wrote {args.json}", file=sys.stderr)
     return 0

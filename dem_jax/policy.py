@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax.heads import MeanFlowConfig, TokenTransformer, head_apply_fn, init_head, make_head
-from dem_jax.heads.meanflow import meanflow_loss, sample
+from dem_jax.heads.meanflow import meanflow_loss, sample, sample_times
+from dem_jax.heads.transformer import context_kv, inference_constants
 from dem_jax.normalization import ChainedNormalizer, Normalizer, fit_chain
 from dem_jax.vision import build_vision, preprocess_images
 
@@ -73,6 +74,7 @@ class PolicyConfig:
     nfe: int = 1
     head_dims: tuple | None = None  # (d, depth, heads) overriding head_size (small test heads)
     vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise impl: "taps" (fused, faster on GPU) | "conv"
+    fast_head: bool = True  # inference: AdaLN modulations precomputed at load, one K|V matmul for all blocks
 
     @classmethod
     def from_dict(cls, d: dict, ignore_unknown: bool = False) -> "PolicyConfig":
@@ -206,8 +208,10 @@ class Policy:
 
         Casting at load instead of inside the jitted call removes one convert kernel per weight and
         half the weight bytes read per call; the numbers are unchanged (flax casts to the compute
-        dtype anyway). Replace ``params`` or its top-level entries to update weights; leaves
-        mutated in place deeper in the tree are not seen.
+        dtype anyway). With ``config.fast_head`` it also holds ``head_fast`` (see
+        :func:`dem_jax.heads.transformer.inference_constants`): the AdaLN modulations of the sampler's
+        fixed (r, t) steps and the blocks' K|V kernels side by side. Replace ``params`` or its top-level
+        entries to update weights; leaves mutated in place deeper in the tree are not seen.
         """
         key = (id(self.params),) + tuple(id(v) for v in self.params.values())
         if self._infer_cache is None or self._infer_cache[0] != key:
@@ -215,6 +219,9 @@ class Policy:
             def to(tree, d):
                 return jax.tree.map(lambda x: x.astype(d) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
             cast = {k: to(v, dt) for k, v in self.params.items() if k in ("vision", "head")}
+            if self.config.fast_head and "head" in self.params:
+                cast["head_fast"] = inference_constants(self.head, self.params["head"],
+                                                        sample_times(self.config.nfe), dt)
             if self.config.language_per_step and self.language is not None:
                 # language weights in the encoder's own compute dtype (cast once, not per call)
                 ldt = getattr(self.language.module, "dtype", None) or jnp.float32
@@ -242,7 +249,15 @@ class Policy:
         hp = {"params": params["head"]}
         ctx = self.head_infer.apply(hp, vis, lang_tokens, lang_mask, proprio, method=TokenTransformer.build_ctx)
         shape = (b, self.config.chunk, self.config.action_dim)
-        z = sample(head_apply_fn(self.head_infer), hp, ctx, shape, rng=key, z0=z0, nfe=nfe)
+        fast = params.get("head_fast")
+        if fast is not None and fast["mods"].shape[0] == nfe:  # constants of this schedule precomputed
+            kv = context_kv(fast, ctx[0])
+
+            def velocity(p, z, r, t, cond, step):
+                return self.head_infer.apply(p, z, r, t, *cond, mods=fast["mods"][step], kv=kv)
+            z = sample(velocity, hp, ctx, shape, rng=key, z0=z0, nfe=nfe, pass_step=True)
+        else:
+            z = sample(head_apply_fn(self.head_infer), hp, ctx, shape, rng=key, z0=z0, nfe=nfe)
         return norms["action"].unnormalize(z)
 
     def loss_fn(self, params, batch: dict, rng: jax.Array, normalizers: dict | None = None):

@@ -12,12 +12,17 @@ import envs  # noqa: F401  (configures XLA before jax)
 import jax
 
 
-def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int = 8) -> dict:
-    env = envs.make(task, num_worlds=worlds, resolution=resolution, render=True)
+def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int = 8, impl: str | None = None,
+          physics_only: bool = False) -> dict:
+    """Control steps/s with cameras every ``render_every`` steps (None if ``physics_only``) and physics only."""
+    impl = impl or envs.registry.default_impl()
+    env = envs.make(task, num_worlds=worlds, resolution=resolution, render=not physics_only, impl=impl)
     ex = envs.expert(env)
     s = env.reset(jax.random.PRNGKey(0))
     a = ex.act(s, jax.random.PRNGKey(1))
-    jax.block_until_ready((env.step(s, a), env.step_physics(s, a)))  # compile both
+    t0 = time.perf_counter()
+    jax.block_until_ready(env.step_physics(s, a) if physics_only else (env.step(s, a), env.step_physics(s, a)))
+    compile_s = time.perf_counter() - t0  # reset above is compiled separately
 
     def run(with_render: bool) -> float:
         st = s
@@ -29,9 +34,9 @@ def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int
         jax.block_until_ready(st)
         return steps / (time.perf_counter() - t)
 
-    r = run(True)
+    r = None if physics_only else run(True)
     p = run(False)
-    return dict(render_steps_per_s=r, physics_steps_per_s=p, worlds=worlds)
+    return dict(render_steps_per_s=r, physics_steps_per_s=p, worlds=worlds, first_step_s=compile_s, impl=impl)
 
 
 def main():
@@ -40,12 +45,18 @@ def main():
     p.add_argument("--worlds", type=int, default=16)
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--steps", type=int, default=48)
+    p.add_argument("--impl", choices=("jax", "warp"), default=None,
+                   help="MJX physics implementation (default: envs.registry.default_impl(): warp on GPU, jax on CPU)")
+    p.add_argument("--physics-only", action="store_true", help="no cameras (skips the rendering row)")
     a = p.parse_args()
-    r = bench(a.task, a.worlds, a.resolution, a.steps)
+    r = bench(a.task, a.worlds, a.resolution, a.steps, impl=a.impl, physics_only=a.physics_only)
     w = r["worlds"]
-    print(f"{a.task}: {w} worlds, {a.resolution}^2, {jax.devices()[0].platform}")
-    print(f"  control steps/s, 2 cameras every 8 steps: {r['render_steps_per_s']:.2f} "
-          f"({r['render_steps_per_s'] * w:.0f} world-steps/s)")
+    dev = jax.devices()[0]
+    print(f"{a.task}: {w} worlds, {a.resolution}^2, impl={r['impl']}, {dev.platform}:{getattr(dev, 'device_kind', '')}, "
+          f"first step {r['first_step_s']:.1f} s")
+    if r["render_steps_per_s"] is not None:
+        print(f"  control steps/s, 2 cameras every 8 steps: {r['render_steps_per_s']:.2f} "
+              f"({r['render_steps_per_s'] * w:.0f} world-steps/s)")
     print(f"  control steps/s, physics only:            {r['physics_steps_per_s']:.2f} "
           f"({r['physics_steps_per_s'] * w:.0f} world-steps/s)")
 

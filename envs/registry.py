@@ -1,6 +1,8 @@
 """Task registry, paper Table I categories, `make`, `default_config` and `expert`."""
 from __future__ import annotations
 
+import os
+
 import jax
 
 from envs.env import KitchenEnv
@@ -42,10 +44,22 @@ def _task(name):
     return TASKS[name]()
 
 
+def default_impl() -> str:
+    """MJX physics implementation used when `make` is given none: ``$DEM_JAX_MJX_IMPL`` if set, else
+    "warp" (MuJoCo Warp kernels, ~10-45x faster on a GPU) on a GPU backend and "jax" elsewhere (the
+    faster one on CPU)."""
+    impl = os.environ.get("DEM_JAX_MJX_IMPL", "")
+    if impl:
+        if impl not in ("jax", "warp"):
+            raise ValueError(f"DEM_JAX_MJX_IMPL must be 'jax' or 'warp', got {impl!r}")
+        return impl
+    return "warp" if jax.default_backend() == "gpu" else "jax"
+
+
 def default_config(task_name: str) -> dict:
     """Default `make` overrides for a task (all keys can be overridden)."""
     t = _task(task_name)
-    return dict(num_worlds=16, resolution=64, render=True, seed_offset=0, impl="jax",
+    return dict(num_worlds=16, resolution=64, render=True, seed_offset=0, impl=default_impl(),
                 timestep=0.01, substeps=5, horizon=t.horizon)
 
 

@@ -191,3 +191,8 @@ def test_random_init_bert_and_neobert_shapes():
         tokens, mask = enc.encode(["open the left drawer"])
         assert tokens.shape == (1, 32, 32) and int(mask.sum()) == 6
         assert np.isfinite(np.asarray(tokens)).all() and np.asarray(tokens[0, :6]).std() > 0
+        # checkpoint="random" (config files) is the same deterministic random model
+        again = make_language_encoder(kind, checkpoint="random", config=cfg)
+        np.testing.assert_array_equal(np.asarray(again.encode(["open the left drawer"])[0]), np.asarray(tokens))
+    with pytest.raises(ValueError, match="not both"):
+        make_language_encoder("bert", checkpoint="random", random_init=True)

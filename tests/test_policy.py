@@ -181,3 +181,23 @@ def test_full_size_act_random_weights():
     a2 = pol.act(imgs, st, lang, rng=jax.random.key(2))
     assert pol.trace_count == n == 1 and pol._act_jit._cache_size() == 1
     assert float(jnp.abs(a2 - a).max()) > 0
+
+
+@pytest.mark.parametrize("nfe", [1, 3])
+def test_fast_head_matches_generic_path(nfe):
+    """Precomputed AdaLN modulations + one K|V matmul give the generic head's actions (fp32)."""
+    cfg = dict(TINY, language_kind="none", inference_dtype="float32", nfe=nfe)
+    fast = Policy.create(PolicyConfig(**cfg), jax.random.key(7))
+    fast.params = _open_head(fast.params)
+    slow = Policy(PolicyConfig(**cfg, fast_head=False), fast.params, fast.normalizers, fast.language)
+    assert "head_fast" in fast.inference_params() and "head_fast" not in slow.inference_params()
+    assert fast.inference_params()["head_fast"]["mods"].shape == (nfe, 2, 1, 6 * 32)
+    imgs, st = _obs()
+    z0 = jax.random.normal(jax.random.key(8), (2, 4, 3))
+    a, b = np.asarray(fast.act(imgs, st, "x", z0=z0)), np.asarray(slow.act(imgs, st, "x", z0=z0))
+    assert np.abs(b - np.asarray(z0)).max() > 0.1  # the head does real work
+    np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-5)
+    fast.params = {**fast.params, "head": jax.tree.map(lambda x: 1.1 * x, fast.params["head"])}  # recomputed
+    slow.params = fast.params
+    np.testing.assert_allclose(np.asarray(fast.act(imgs, st, "x", z0=z0)), np.asarray(slow.act(imgs, st, "x", z0=z0)),
+                               atol=2e-5, rtol=1e-5)

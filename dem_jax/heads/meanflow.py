@@ -108,13 +108,21 @@ def meanflow_loss(apply_fn: Callable, params: Any, x: jax.Array, cond: Any, rng:
     return loss, aux
 
 
+def sample_times(nfe: int) -> list[tuple[float, float]]:
+    """``(r, t)`` of each sampler step: ``ts = linspace(1, 0, nfe + 1)``, step i goes t=ts[i] -> r=ts[i+1]."""
+    ts = [1.0 - i / nfe for i in range(nfe + 1)]
+    return [(ts[i + 1], ts[i]) for i in range(nfe)]
+
+
 def sample(apply_fn: Callable, params: Any, cond: Any, shape: tuple[int, int, int],
-           rng: jax.Array | None = None, z0: jax.Array | None = None, nfe: int = 1) -> jax.Array:
+           rng: jax.Array | None = None, z0: jax.Array | None = None, nfe: int = 1,
+           pass_step: bool = False) -> jax.Array:
     """Integrate from noise (t = 1) to data (t = 0) in ``nfe`` average-velocity steps.
 
     ``z <- z - (t - r) u(z, r, t)`` over ``ts = linspace(1, 0, nfe + 1)``; nfe = 1 is
     ``a = eps - u(eps, 0, 1)``. shape = (B, H, A); ``z0 [B, H, A]`` overrides the noise draw.
-    Returns normalised actions [B, H, A] float32 (not clipped).
+    Returns normalised actions [B, H, A] float32 (not clipped). ``pass_step``: call
+    ``apply_fn(..., step=i)`` with the step index (for per-step precomputed inputs).
     """
     if nfe < 1:
         raise ValueError(f"nfe must be >= 1, got {nfe}")
@@ -127,9 +135,9 @@ def sample(apply_fn: Callable, params: Any, cond: Any, shape: tuple[int, int, in
             raise ValueError(f"z0 has shape {tuple(z0.shape)}, expected {tuple(shape)}")
         z = z0.astype(jnp.float32)
     b = shape[0]
-    ts = [1.0 - i / nfe for i in range(nfe + 1)]
-    for i in range(nfe):
-        t = jnp.full((b,), ts[i], jnp.float32)
-        r = jnp.full((b,), ts[i + 1], jnp.float32)
-        z = z - (ts[i] - ts[i + 1]) * apply_fn(params, z, r, t, cond)
+    for i, (r0, t0) in enumerate(sample_times(nfe)):
+        t = jnp.full((b,), t0, jnp.float32)
+        r = jnp.full((b,), r0, jnp.float32)
+        kw = {"step": i} if pass_step else {}
+        z = z - (t0 - r0) * apply_fn(params, z, r, t, cond, **kw)
     return z

@@ -113,9 +113,12 @@ class CrossAttention(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, ctx: jax.Array, mask: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, ctx: jax.Array, mask: jax.Array, kv: jax.Array | None = None) -> jax.Array:
+        """``kv [B, N, 2d]``: this block's K|V projection of ``ctx``, precomputed (then ``kv`` is not applied)."""
         q = linear(self.dim, self.dim, "q", self.dtype)(x)
-        k, v = jnp.split(linear(2 * self.dim, self.dim, "kv", self.dtype)(ctx), 2, axis=-1)
+        if kv is None:
+            kv = linear(2 * self.dim, self.dim, "kv", self.dtype)(ctx)
+        k, v = jnp.split(kv, 2, axis=-1)
         return linear(self.dim, self.dim, "proj", self.dtype)(attention(q, k, v, self.heads, mask))
 
 
@@ -147,8 +150,11 @@ class AdaBlock(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, h: jax.Array, c: jax.Array) -> jax.Array:
-        mod = AdaModulation(self.dim, self.dtype, name="ada")(c)[:, None, :]
+    def __call__(self, h: jax.Array, c: jax.Array | None, mod: jax.Array | None = None) -> jax.Array:
+        """``mod [B|1, 6d]``: the modulation ``ada(c)``, precomputed (then ``c`` is unused)."""
+        if mod is None:
+            mod = AdaModulation(self.dim, self.dtype, name="ada")(c)
+        mod = mod[:, None, :]
         s1, b1, g1, s2, b2, g2 = jnp.split(mod, 6, axis=-1)
         x = layer_norm(h) * (1 + s1) + b1
         h = h + g1 * SelfAttention(self.dim, self.heads, self.dtype, name="attn")(x)
@@ -163,25 +169,32 @@ class CrossBlock(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, h, c, ctx, mask):
-        h = AdaBlock(self.dim, self.heads, self.dtype, name="ada_block")(h, c)
+    def __call__(self, h, c, ctx, mask, mod=None, kv=None):
+        h = AdaBlock(self.dim, self.heads, self.dtype, name="ada_block")(h, c, mod)
         gate = self.param("gate", nn.initializers.zeros, (self.dim,), jnp.float32).astype(self.dtype)
         return h + gate * CrossAttention(self.dim, self.heads, self.dtype, name="cross")(
-            layer_norm(h), ctx, mask)
+            layer_norm(h), ctx, mask, kv)
 
 
 class BlockStack(nn.Module):
-    """``depth`` CrossBlocks named ``0..depth-1``; also returns h right after block ``depth // 2``."""
+    """``depth`` CrossBlocks named ``0..depth-1``; also returns h right after block ``depth // 2``.
+
+    Optional precomputed inputs (see :func:`inference_constants`): ``mods [depth, B|1, 6d]`` (AdaLN
+    modulations) and ``kv [B, N, depth * 2d]`` (every block's K|V projection of ``ctx``, block-major).
+    """
     dim: int
     depth: int
     heads: int
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, h, c, ctx, mask):
+    def __call__(self, h, c, ctx, mask, mods=None, kv=None):
         mid = None
+        w = 2 * self.dim
         for i in range(self.depth):
-            h = CrossBlock(self.dim, self.heads, self.dtype, name=str(i))(h, c, ctx, mask)
+            h = CrossBlock(self.dim, self.heads, self.dtype, name=str(i))(
+                h, c, ctx, mask, None if mods is None else mods[i],
+                None if kv is None else kv[..., i * w:(i + 1) * w])
             if i == self.depth // 2:
                 mid = h
         return h, mid
@@ -233,11 +246,19 @@ class TokenTransformer(nn.Module):
                                 jnp.ones((b, 1), bool)], axis=1)
         return ctx, mask
 
-    def __call__(self, z, r, t, ctx, mask, return_hidden: bool = False):
-        """u(z, r, t | ctx): z [B, H, A], r/t [B] -> u [B, H, A] float32 (and mid [B, H, d])."""
+    def time_condition(self, r, t):
+        """c = r_emb(r) + t_emb(t): r, t [B] -> [B, d]."""
+        return self.r_emb(r) + self.t_emb(t)
+
+    def __call__(self, z, r, t, ctx, mask, return_hidden: bool = False, mods=None, kv=None):
+        """u(z, r, t | ctx): z [B, H, A], r/t [B] -> u [B, H, A] float32 (and mid [B, H, d]).
+
+        ``mods``/``kv``: precomputed modulations / context K|V (see :class:`BlockStack`); with ``mods``
+        r and t are not read (the modulations already encode them).
+        """
         h = self.a_in(z.astype(self.dtype)) + self.pos.astype(self.dtype)
-        c = self.r_emb(r) + self.t_emb(t)
-        h, mid = self.blocks(h, c, ctx.astype(self.dtype), mask)
+        c = None if mods is not None else self.time_condition(r, t)
+        h, mid = self.blocks(h, c, ctx.astype(self.dtype), mask, mods, kv)
         u = self.out(layer_norm(h)).astype(jnp.float32)
         if return_hidden:
             return u, mid.astype(jnp.float32)
@@ -247,6 +268,37 @@ class TokenTransformer(nn.Module):
         """build_ctx + __call__ in one go (also the init entry point)."""
         ctx, mask = self.build_ctx(vis_tokens, lang_tokens, lang_mask, proprio)
         return self(z, r, t, ctx, mask, return_hidden=return_hidden)
+
+
+def inference_constants(head: TokenTransformer, params: dict, times: list[tuple[float, float]],
+                        dtype: Any = jnp.bfloat16) -> dict:
+    """Inputs of the sampler that depend only on the weights, computed once at load (in float32).
+
+    ``params``: the head's param tree; ``times``: the sampler's ``(r, t)`` per step. Returns
+    ``mods [steps, depth, 1, 6d]`` (every block's AdaLN modulation ``ada(r_emb(r) + t_emb(t))``, which
+    for a fixed schedule never changes) and ``kv_kernel [d, depth * 2d]`` / ``kv_bias [depth * 2d]``
+    (the blocks' K|V projections side by side, so one matmul per call projects the context for all
+    blocks). Cast to ``dtype``. Use with :func:`context_kv` and ``TokenTransformer(..., mods=, kv=)``.
+    """
+    p = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
+    f32 = head.clone(dtype=jnp.float32)
+    blocks = [p["blocks"][str(i)] for i in range(head.depth)]
+    mods = []
+    for r, t in times:
+        c = f32.apply({"params": p}, jnp.full((1,), r, jnp.float32), jnp.full((1,), t, jnp.float32),
+                      method=TokenTransformer.time_condition)
+        sc = nn.silu(c)
+        mods.append(jnp.stack([sc @ b["ada_block"]["ada"]["1"]["kernel"] + b["ada_block"]["ada"]["1"]["bias"]
+                               for b in blocks]))
+    return {"mods": jnp.stack(mods).astype(dtype),
+            "kv_kernel": jnp.concatenate([b["cross"]["kv"]["kernel"] for b in blocks], 1).astype(dtype),
+            "kv_bias": jnp.concatenate([b["cross"]["kv"]["bias"] for b in blocks]).astype(dtype)}
+
+
+def context_kv(consts: dict, ctx: jax.Array) -> jax.Array:
+    """Every block's K|V projection of ``ctx [B, N, d]`` in one matmul -> ``[B, N, depth * 2d]``."""
+    k = consts["kv_kernel"]
+    return jnp.einsum("bnd,de->bne", ctx.astype(k.dtype), k) + consts["kv_bias"]
 
 
 def make_head(size: str = "new100m", vis_dim: int = 512, lang_dim: int = 768, proprio_dim: int = 16,

@@ -152,6 +152,8 @@ def make_language_encoder(kind: str = "minilm", checkpoint: str | os.PathLike | 
     Args:
       checkpoint: local HF-format dir or hub id found in the local HF cache (never downloaded).
         ``minilm`` defaults to the embedded weights, ``neobert`` to the cached ``chandar-lab/NeoBERT``.
+        ``"random"``: random weights (seed ``seed``, deterministic), as ``random_init=True``; for
+        benchmarks and runs on machines without the checkpoint (configs: ``model.language_checkpoint``).
       task_names: ``one_hot`` only: task names (index = position) or ``{instruction: task_name}``;
         ``aliases`` adds ``{instruction: task_name}`` entries.
       random_init / config / seed: random weights for ``bert`` / ``neobert`` (tests, ablations).
@@ -175,6 +177,10 @@ def make_language_encoder(kind: str = "minilm", checkpoint: str | os.PathLike | 
         enc.task_names = names
         return enc
     tok = bert_tokenizer(vocab_path)
+    if checkpoint == "random":
+        if random_init:
+            raise ValueError("pass either checkpoint='random' or random_init=True, not both")
+        checkpoint, random_init = None, True
     if random_init:
         if checkpoint is not None:
             raise ValueError("pass either checkpoint or random_init=True, not both")

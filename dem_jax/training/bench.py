@@ -1,7 +1,7 @@
 """Benchmark the train step of any config: ``python -m dem_jax.training.bench --config dem.py:tiny``.
 
-Prints (and with ``--json`` writes) the compile time, the mean/median train-step wall time [ms] and the
-throughput [samples/s] at the config's global batch over all visible devices. Data comes from the synthetic
+Prints (and with ``--json`` writes) the compile time, the mean/median train-step wall time [ms], the peak
+device memory (where the backend reports it) and the throughput [samples/s] at the config's global batch over all visible devices. Data comes from the synthetic
 source (same shapes as the loader) so the number measures the step, not video decoding; the batch is built
 once and re-used. Extra ``--config.key=value`` overrides apply (e.g. ``--config.batch_size=32``).
 """
@@ -40,7 +40,9 @@ def run_bench(config, steps: int = 10, warmup: int = 2) -> dict:
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
     times = np.asarray(times)
-    return {"devices": jax.device_count(), "platform": jax.devices()[0].platform,
+    stats = getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}
+    return {"peak_device_memory_gib": round(stats["peak_bytes_in_use"] / 2**30, 2) if "peak_bytes_in_use" in stats
+            else None,"devices": jax.device_count(), "platform": jax.devices()[0].platform,
             "device_kind": jax.devices()[0].device_kind, "global_batch": int(config.batch_size),
             "first_step_s (compile+run)": round(compile_s, 2), "step_ms_mean": round(1e3 * times.mean(), 2),
             "step_ms_median": round(1e3 * float(np.median(times)), 2), "step_ms_min": round(1e3 * times.min(), 2),

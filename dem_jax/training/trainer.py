@@ -7,6 +7,7 @@ step ``n``'s dropout-free randomness is ``fold_in(rng, n)``, so resuming reprodu
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import jax
@@ -89,6 +90,8 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
     ``stop_after``: stop (after saving) once this many total steps are done, without changing the schedule
     (used to test interruption). Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
     Raises :class:`NonFiniteError` on a non-finite metric (pending saves are finished first).
+    Logged metrics also carry ``data_wait_ms``: the mean host time per step spent waiting for the data
+    source (and its transfer) since the previous log (near 0 when the loader keeps up).
     """
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
     workdir = Path(workdir)
@@ -121,6 +124,7 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
     losses: dict[int, float] = {}
     since_save: list[float] = []
     last_good = latest
+    waits: list[float] = []  # host seconds blocked on the data source per step, since the last log
 
     def drain(step_now):
         """Host-read pending metrics in order; log them; raise on the first non-finite one."""
@@ -136,12 +140,17 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
             losses[s] = float(m["loss"])
             since_save.append(float(m["loss"]))
             if config.log.every and (s % config.log.every == 0 or s == step_now):
-                log.log(s, {k: float(v) for k, v in m.items()})
+                extra = {"data_wait_ms": 1e3 * float(np.mean(waits))} if waits and s == step_now else {}
+                log.log(s, {**{k: float(v) for k, v in m.items()}, **extra})
+        if waits and host:
+            waits.clear()
 
     step = start
     try:
         while step < total:
+            t_wait = time.perf_counter()
             batch = sharding.shard_batch(next(source), mesh)
+            waits.append(time.perf_counter() - t_wait)
             params, opt_state, metrics = step_fn(params, opt_state, consts, batch, rng, jnp.int32(step))
             step += 1
             pending.append((step, metrics))
