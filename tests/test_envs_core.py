@@ -125,3 +125,14 @@ def test_open_cabinet_and_drawer_start_closed(env, state0):
     for name, joint, limit in (("OpenCabinet", "cab_door", 0.05), ("OpenDrawer", "drawer", 0.05)):
         w = _world_of(env, state0, name)
         assert 0.0 <= float(state0.data.qpos[w, env.ids.fix_q[joint]]) <= limit + 1e-6
+
+
+def test_default_impl_follows_backend_and_env_var(monkeypatch):
+    from envs.registry import default_config, default_impl
+    monkeypatch.delenv("DEM_JAX_MJX_IMPL", raising=False)
+    assert default_impl() == ("warp" if jax.default_backend() == "gpu" else "jax")
+    monkeypatch.setenv("DEM_JAX_MJX_IMPL", "warp")
+    assert default_config("OpenDrawer")["impl"] == "warp"
+    monkeypatch.setenv("DEM_JAX_MJX_IMPL", "mjwarp")
+    with pytest.raises(ValueError, match="DEM_JAX_MJX_IMPL"):
+        default_impl()
