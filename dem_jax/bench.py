@@ -117,10 +117,12 @@ def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int
 
 def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int = 100, iters: int = 300,
             dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
-            depthwise: str = "taps", modes: tuple[bool, ...] = (False, True), fast_head: bool = True) -> list[dict]:
+            depthwise: str = "taps", modes: tuple[bool, ...] = (False, True), fast_head: bool = True,
+            on_row=None) -> list[dict]:
     """Benchmark rows (one per mode and batch size); see the module docstring.
 
-    ``modes``: which rows, False = cached, True = per-step.
+    ``modes``: which rows, False = cached, True = per-step. ``on_row(rows)`` is called after each row
+    (so a run cut short keeps what it measured).
     """
     rows = []
     base = None
@@ -143,6 +145,8 @@ def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int 
                          "samples_per_s": b * 1000.0 / med, "power_w": power,
                          "j_per_call": None if power is None else power * med / 1e3, "first_call_s": compile_s,
                          "retraces": pol.trace_count, "iters": iters, "warmup": warmup})
+            if on_row is not None:
+                on_row(rows)
     return rows
 
 
@@ -182,13 +186,17 @@ def main(argv=None) -> int:
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     config = args.config if args.config != "auto" else ("small" if dev.platform == "cpu" else "full")
     modes = {"both": (False, True), "cached": (False,), "per-step": (True,)}[args.rows]
+
+    def save(rows):
+        r = rows[-1]
+        print(f"[bench] {r['system']} batch {r['batch']}: {r['median_ms']:.3f} ms median", file=sys.stderr, flush=True)
+        with open(args.json, "w") as fh:
+            json.dump({"device": device, "config": config, "dtype": args.dtype, "depthwise": args.depthwise,
+                       "fast_head": not args.no_fast_head,
+                       "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}, fh, indent=2)
     rows = latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, depthwise=args.depthwise,
-                   modes=modes, fast_head=not args.no_fast_head)
+                   modes=modes, fast_head=not args.no_fast_head, on_row=save)
     print(markdown(rows, device))
-    with open(args.json, "w") as fh:
-        json.dump({"device": device, "config": config, "dtype": args.dtype, "depthwise": args.depthwise,
-                   "fast_head": not args.no_fast_head,
-                   "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}, fh, indent=2)
     print(f"wrote {args.json}", file=sys.stderr)
     return 0
 

@@ -29,6 +29,7 @@ import numpy as np
 
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*op_name=\"([^\"]*)\"")
 _SUFFIX = re.compile(r"[.]\d+$")
+_KSUFFIX = re.compile(r"_(\d+)$")
 _FOLD = ((re.compile(r"layers_\d+"), "layers_*"), (re.compile(r"blocks/\d+"), "blocks/*"),
          (re.compile(r"/\d+/"), "/*/"), (re.compile(r"^jit\([^)]*\)/"), ""))
 
@@ -100,6 +101,13 @@ def summarise(events: list[dict], names: dict[str, str], calls: int, depth: int 
         args = e.get("args", {})
         hlo = args.get("hlo_op") or args.get("long_name", "").split(" ")[0].lstrip("%") or e.get("name", "")
         src = names.get(hlo)
+        if src is None or hlo.startswith("command_buffer"):
+            # kernels replayed from a CUDA graph carry the graph's op: the kernel is named after its fusion
+            kname = e.get("name", "")
+            src = names.get(kname) or names.get(_KSUFFIX.sub(r".\1", kname))
+            if src is None and hlo.startswith("command_buffer"):
+                hlo = "library kernel (cuBLAS/cuDNN) in a CUDA graph" if "::" in kname or "(" in kname \
+                    else kname
         if src is None:
             unknown += 1
             src = "[" + _SUFFIX.sub("", hlo) + "]"

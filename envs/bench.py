@@ -46,7 +46,7 @@ def main():
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--steps", type=int, default=48)
     p.add_argument("--impl", choices=("jax", "warp"), default=None,
-                   help="MJX physics implementation (default: envs.registry.default_impl(): warp on GPU, jax on CPU)")
+                   help="MJX physics implementation (default: envs.registry.default_impl(): $DEM_JAX_MJX_IMPL or jax)")
     p.add_argument("--physics-only", action="store_true", help="no cameras (skips the rendering row)")
     a = p.parse_args()
     r = bench(a.task, a.worlds, a.resolution, a.steps, impl=a.impl, physics_only=a.physics_only)

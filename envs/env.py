@@ -24,6 +24,8 @@ from envs.render import Renderer
 
 POS_SCALE, ROT_SCALE = 0.05, 0.5
 BASE_SCALE = np.array([1.0, 1.0, 1.5, 0.2], np.float32)
+#: Warp impl buffer sizes = this factor x the JAX impl's contact / constraint-row counts (see KitchenEnv).
+WARP_CONTACT_FACTOR = 2
 
 
 @flax.struct.dataclass
@@ -67,6 +69,13 @@ class KitchenEnv:
         self.horizon = horizon or max(t.horizon for t in self.tasks)
         self.task_id = 0 if len(self.tasks) == 1 else None
         self.mx = mjx.put_model(self.mjm, impl=impl)
+        if impl == "warp":
+            # MuJoCo Warp sizes its contact / constraint buffers from naconmax (contacts of all worlds
+            # together) / njmax (constraint rows per world); past them it drops contacts with "overflow"
+            # warnings (defaults here: 48 / 64). Sized from the JAX impl's fixed per-world buffers.
+            d0 = mjx.make_data(self.mjm)
+            self.warp_sizes = dict(naconmax=WARP_CONTACT_FACTOR * int(d0._impl.contact.dist.shape[0]) * num_worlds,
+                                   njmax=WARP_CONTACT_FACTOR * int(d0._impl.efc_J.shape[0]))
         self.renderer = Renderer(self.mjm, num_worlds, resolution) if render else None
         self.reset = jax.jit(self._reset)
         self.step = jax.jit(self._step)
@@ -102,7 +111,7 @@ class KitchenEnv:
         k_lay, k_task = jax.random.split(rng)
         fields, lay = layout.sample(k_lay, self.mjm, self.kit.geom_palette, self.ids)
         m = self._model(fields)
-        d = mjx.make_data(m) if self.impl == "jax" else mjx.make_data(self.mjm, impl="warp")
+        d = mjx.make_data(m) if self.impl == "jax" else mjx.make_data(self.mjm, impl="warp", **self.warp_sizes)
         qpos, goal, instr = self._task_switch(tid, "init", k_task, lay, jp.asarray(self.mjm.qpos0))
         ids = self.ids
         ctrl = jp.zeros(self.mjm.nu).at[ids.ctrl_base].set(qpos[ids.base_q])

@@ -45,15 +45,16 @@ def _task(name):
 
 
 def default_impl() -> str:
-    """MJX physics implementation used when `make` is given none: ``$DEM_JAX_MJX_IMPL`` if set, else
-    "warp" (MuJoCo Warp kernels, ~10-45x faster on a GPU) on a GPU backend and "jax" elsewhere (the
-    faster one on CPU)."""
-    impl = os.environ.get("DEM_JAX_MJX_IMPL", "")
-    if impl:
-        if impl not in ("jax", "warp"):
-            raise ValueError(f"DEM_JAX_MJX_IMPL must be 'jax' or 'warp', got {impl!r}")
-        return impl
-    return "warp" if jax.default_backend() == "gpu" else "jax"
+    """MJX physics implementation used when `make` is given none: ``$DEM_JAX_MJX_IMPL`` if set, else "jax".
+
+    "warp" (MuJoCo Warp kernels) steps much faster on a GPU, but the scripted experts are tuned on the JAX
+    impl and do not transfer yet: PickPlaceCounterToCabinet's expert succeeds 2/8 under Warp vs 8/8 under JAX
+    on the same seeds (CPU, 2026-12-15; OpenDrawer 8/8 under both). Set the variable to "warp" to opt in.
+    """
+    impl = os.environ.get("DEM_JAX_MJX_IMPL", "") or "jax"
+    if impl not in ("jax", "warp"):
+        raise ValueError(f"DEM_JAX_MJX_IMPL must be 'jax' or 'warp', got {impl!r}")
+    return impl
 
 
 def default_config(task_name: str) -> dict:

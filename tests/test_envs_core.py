@@ -127,12 +127,23 @@ def test_open_cabinet_and_drawer_start_closed(env, state0):
         assert 0.0 <= float(state0.data.qpos[w, env.ids.fix_q[joint]]) <= limit + 1e-6
 
 
-def test_default_impl_follows_backend_and_env_var(monkeypatch):
+def test_default_impl_and_env_var(monkeypatch):
     from envs.registry import default_config, default_impl
     monkeypatch.delenv("DEM_JAX_MJX_IMPL", raising=False)
-    assert default_impl() == ("warp" if jax.default_backend() == "gpu" else "jax")
+    assert default_impl() == "jax"  # the experts are tuned on the JAX impl
     monkeypatch.setenv("DEM_JAX_MJX_IMPL", "warp")
     assert default_config("OpenDrawer")["impl"] == "warp"
     monkeypatch.setenv("DEM_JAX_MJX_IMPL", "mjwarp")
     with pytest.raises(ValueError, match="DEM_JAX_MJX_IMPL"):
         default_impl()
+
+
+def test_warp_impl_buffers_hold_every_contact():
+    """MuJoCo Warp's contact buffer is shared by all worlds; the env sizes it (and the constraint rows) from
+    the JAX impl's per-world buffers so nothing overflows (its defaults, 48 / 64, dropped contacts)."""
+    from mujoco import mjx
+    env = envs.make("OpenDrawer", num_worlds=3, render=False, impl="warp")
+    d0 = mjx.make_data(env.mjm)
+    ncon, nefc = d0._impl.contact.dist.shape[0], d0._impl.efc_J.shape[0]
+    assert env.warp_sizes == {"naconmax": 2 * ncon * 3, "njmax": 2 * nefc}
+    assert env.warp_sizes["naconmax"] > 48 and env.warp_sizes["njmax"] > 64  # MuJoCo Warp's defaults here

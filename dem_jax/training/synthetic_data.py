@@ -21,6 +21,8 @@ class SyntheticSource:
     numbered), state_dim, action_dim, seed, process_index (multi-host: distinct data per process).
     """
 
+    NOISE_POOL = 8  # distinct noise textures per camera (fixed at init; one is picked per sample)
+
     def __init__(self, batch_size: int, chunk: int, image_size: int, num_cameras: int = 2, num_tasks: int = 2,
                  state_dim: int = 16, action_dim: int = 12, seed: int = 0, process_index: int = 0):
         if min(batch_size, chunk, image_size, num_cameras, num_tasks) < 1:
@@ -34,6 +36,9 @@ class SyntheticSource:
         self._w_state = w.normal(size=(state_dim, action_dim)).astype(np.float32) * 0.3
         self._w_task = w.normal(size=(num_tasks, action_dim)).astype(np.float32)
         self._freq = np.linspace(0.5, 2.0, action_dim, dtype=np.float32)
+        # image noise: a fixed pool of uint8 textures (+-0.1 of full scale) picked per sample, so a 256^2
+        # batch of 64 costs ~20 ms instead of ~1 s of float noise (the loader's rate, not a bottleneck)
+        self._noise = w.integers(0, 52, size=(self.NOISE_POOL, num_cameras, image_size, image_size, 3), dtype=np.uint8)
 
     def batch(self, i: int) -> dict:
         """The ``i``-th batch (pure function of i)."""
@@ -42,8 +47,9 @@ class SyntheticSource:
         task = rng.integers(0, len(self.instructions), size=b).astype(np.int32)
         state = rng.normal(size=(b, self.state_dim)).astype(np.float32)
         level = rng.uniform(0.2, 0.8, size=(b, 1, 1, 1, 1)).astype(np.float32)
-        noise = rng.uniform(-0.1, 0.1, size=(b, k, s, s, 3)).astype(np.float32)
-        images = np.clip((level + noise) * 255, 0, 255).astype(np.uint8)
+        pick = rng.integers(0, self.NOISE_POOL, size=b)
+        # level * 255 - 26 in [25, 178] plus noise in [0, 51]: stays in 0..255 without clipping
+        images = self._noise[pick] + np.round(level * 255 - 26).astype(np.uint8)
         tt = np.arange(h, dtype=np.float32)[None, :, None] / max(h, 1)
         base = state @ self._w_state + self._w_task[task] + 2.0 * (level[:, 0, 0, 0] - 0.5)
         actions = (base[:, None, :] * np.cos(self._freq[None, None] * tt)).astype(np.float32)
