@@ -95,11 +95,13 @@ def time_calls(fn, warmup: int, iters: int) -> tuple[list[float], float | None]:
 
 
 def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
-                 depthwise: str = "taps", base: Policy | None = None, fast_head: bool = True) -> Policy:
+                 depthwise: str = "taps", base: Policy | None = None, fast_head: bool = True,
+                 packed: bool = False) -> Policy:
     """The benchmark policy of ``config`` (random weights, head branches opened so every layer works).
 
     ``per_step``: the language encoder runs inside the call. ``base``: reuse its params/encoder.
-    ``fast_head``: :attr:`PolicyConfig.fast_head` (precomputed modulations, one K|V matmul).
+    ``fast_head``: :attr:`PolicyConfig.fast_head` (precomputed modulations, one K|V matmul); ``packed``:
+    :attr:`PolicyConfig.packed_weights`.
     """
     cfg, lang_kw = _configs(config)
     cfg.inference_dtype, cfg.language_vocab, cfg.vision_depthwise = dtype, vocab, depthwise
@@ -111,14 +113,15 @@ def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int
         base = Policy.create(cfg, jax.random.key(seed), language=language)
         # open the zero-initialised branches so every layer does real work on non-trivial values
         base.params["head"] = jax.tree.map(lambda x: x + 0.01, base.params["head"])
-    cfg_m = PolicyConfig(**{**cfg.to_dict(), "language_per_step": per_step, "fast_head": fast_head})
+    cfg_m = PolicyConfig(**{**cfg.to_dict(), "language_per_step": per_step, "fast_head": fast_head,
+                                       "packed_weights": packed})
     return Policy(cfg_m, base.params, base.normalizers, base.language)
 
 
 def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int = 100, iters: int = 300,
             dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
             depthwise: str = "taps", modes: tuple[bool, ...] = (False, True), fast_head: bool = True,
-            on_row=None) -> list[dict]:
+            on_row=None, packed: bool = False) -> list[dict]:
     """Benchmark rows (one per mode and batch size); see the module docstring.
 
     ``modes``: which rows, False = cached, True = per-step. ``on_row(rows)`` is called after each row
@@ -127,7 +130,7 @@ def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int 
     rows = []
     base = None
     for per_step in modes:
-        pol = bench_policy(config, per_step, dtype, seed, vocab, depthwise, base, fast_head)
+        pol = bench_policy(config, per_step, dtype, seed, vocab, depthwise, base, fast_head, packed)
         base, cfg = pol, pol.config
         for b in batches:
             rng = np.random.default_rng(seed)
@@ -176,6 +179,7 @@ def main(argv=None) -> int:
     lat.add_argument("--depthwise", choices=("conv", "taps"), default="taps",
                      help="ConvNeXt depthwise-conv implementation (same weights)")
     lat.add_argument("--no-fast-head", action="store_true", help="generic head path (PolicyConfig.fast_head=False)")
+    lat.add_argument("--packed", action="store_true", help="weights as one buffer per dtype (PolicyConfig.packed_weights)")
     lat.add_argument("--rows", choices=("both", "cached", "per-step"), default="both", help="which rows to time")
     lat.add_argument("--json", default="latency.json", help="output JSON path")
     args = ap.parse_args(argv)
@@ -192,10 +196,10 @@ def main(argv=None) -> int:
         print(f"[bench] {r['system']} batch {r['batch']}: {r['median_ms']:.3f} ms median", file=sys.stderr, flush=True)
         with open(args.json, "w") as fh:
             json.dump({"device": device, "config": config, "dtype": args.dtype, "depthwise": args.depthwise,
-                       "fast_head": not args.no_fast_head,
+                       "fast_head": not args.no_fast_head, "packed_weights": args.packed,
                        "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}, fh, indent=2)
     rows = latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, depthwise=args.depthwise,
-                   modes=modes, fast_head=not args.no_fast_head, on_row=save)
+                   modes=modes, fast_head=not args.no_fast_head, on_row=save, packed=args.packed)
     print(markdown(rows, device))
     print(f"wrote {args.json}", file=sys.stderr)
     return 0

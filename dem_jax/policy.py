@@ -22,6 +22,7 @@ from dem_jax.heads import MeanFlowConfig, TokenTransformer, head_apply_fn, init_
 from dem_jax.heads.meanflow import meanflow_loss, sample, sample_times
 from dem_jax.heads.transformer import context_kv, inference_constants
 from dem_jax.normalization import ChainedNormalizer, Normalizer, fit_chain
+from dem_jax.packing import pack, unpack
 from dem_jax.vision import build_vision, preprocess_images
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -75,6 +76,7 @@ class PolicyConfig:
     head_dims: tuple | None = None  # (d, depth, heads) overriding head_size (small test heads)
     vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise impl: "taps" (fused, faster on GPU) | "conv"
     fast_head: bool = True  # inference: AdaLN modulations precomputed at load, one K|V matmul for all blocks
+    packed_weights: bool = False  # inference: vision/head weights passed as one buffer per dtype (fewer jit args)
 
     @classmethod
     def from_dict(cls, d: dict, ignore_unknown: bool = False) -> "PolicyConfig":
@@ -161,6 +163,7 @@ class Policy:
         self._tok_cache: dict[tuple, tuple] = {}
         self._infer_cache: tuple | None = None  # (ids of params entries, params cast to inference_dtype)
         self._act_jit = jax.jit(self._act_impl, static_argnames=("nfe",))
+        self._packed: tuple | None = None  # (inference_params() it was built from, buffers, layout)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -229,6 +232,21 @@ class Policy:
             self._infer_cache = (key, {**self.params, **cast})
         return self._infer_cache[1]
 
+    def call_params(self) -> dict:
+        """What ``act`` passes to the jitted function: :meth:`inference_params`, or with
+        ``config.packed_weights`` its vision / head / head_fast weights packed into one buffer per dtype
+        (:mod:`dem_jax.packing`; unpacked inside the program, same numbers)."""
+        ip = self.inference_params()
+        if not self.config.packed_weights:
+            return ip
+        if self._packed is None or self._packed[0] is not ip:
+            sub = {k: ip[k] for k in ("vision", "head", "head_fast") if k in ip}
+            bufs, layout = pack(sub)
+            if self._packed is not None and self._packed[2] != layout:
+                self._act_jit = jax.jit(self._act_impl, static_argnames=("nfe",))  # a new tree: retrace
+            self._packed = (ip, {"packed": bufs}, layout)
+        return self._packed[1]
+
     # ------------------------------------------------------------------ pure pieces
     def encode_vision(self, vis_params, images, train: bool = False) -> jax.Array:
         """images uint8 [B,K,H,W,3] (or float [0,1]) -> vis tokens float32 [B, K*N, D]."""
@@ -241,6 +259,8 @@ class Policy:
     def _act_impl(self, params, norms, images, state, lang_tokens, lang_mask, lang_ids, lang_params, z0, key,
                   nfe=1):
         self.trace_count += 1
+        if "packed" in params:
+            params = unpack(params["packed"], self._packed[2])
         if lang_ids is not None:
             lang_tokens, lang_mask = self.language.apply(lang_params, lang_ids, lang_mask)
         vis = self.encode_vision(params["vision"], images)
@@ -364,5 +384,5 @@ class Policy:
             z0 = jnp.asarray(z0, jnp.float32)
             if z0.shape != (b, self.config.chunk, self.config.action_dim):
                 raise ValueError(f"z0 must be [{b}, {self.config.chunk}, {self.config.action_dim}], got {z0.shape}")
-        return self._act_jit(self.inference_params(), self.normalizers, images, jnp.asarray(state, jnp.float32), **lang,
+        return self._act_jit(self.call_params(), self.normalizers, images, jnp.asarray(state, jnp.float32), **lang,
                              z0=z0, key=rng, nfe=nfe or self.config.nfe)

@@ -127,10 +127,11 @@ def summarise(events: list[dict], names: dict[str, str], calls: int, depth: int 
 
 
 def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype: str = "bfloat16",
-            depthwise: str = "taps", warmup: int = 20, depth: int = 6, fast_head: bool = True) -> dict:
+            depthwise: str = "taps", warmup: int = 20, depth: int = 6, fast_head: bool = True,
+            packed: bool = False) -> dict:
     """Trace ``calls`` calls of the benchmark policy; returns the summary (see module docstring)."""
     from dem_jax.bench import INSTRUCTION, bench_policy
-    pol = bench_policy(config, per_step, dtype=dtype, depthwise=depthwise, fast_head=fast_head)
+    pol = bench_policy(config, per_step, dtype=dtype, depthwise=depthwise, fast_head=fast_head, packed=packed)
     cfg = pol.config
     rng = np.random.default_rng(0)
     imgs = jax.device_put(rng.integers(0, 256, (batch, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), np.uint8))
@@ -140,7 +141,7 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
         pol.act(imgs, state, INSTRUCTION, rng=keys[i]).block_until_ready()
     lang = {k: None for k in ("lang_tokens", "lang_mask", "lang_ids", "lang_params")}
     lang.update(pol.language_inputs(INSTRUCTION, batch))
-    lowered = pol._act_jit.lower(pol.inference_params(), pol.normalizers, imgs, state, **lang, z0=None,
+    lowered = pol._act_jit.lower(pol.call_params(), pol.normalizers, imgs, state, **lang, z0=None,
                                  key=keys[0], nfe=cfg.nfe)
     hlo = lowered.compile().as_text()
     os.makedirs(out, exist_ok=True)
@@ -154,7 +155,7 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
             walls.append((time.perf_counter() - t0) * 1e3)
     summary = summarise(device_events(load_trace(out)), op_names(hlo), calls, depth, kernels=True)
     dev = jax.devices()[0]
-    summary.update(fast_head=fast_head, device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", config=config, batch=batch,
+    summary.update(fast_head=fast_head, packed=packed, device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", config=config, batch=batch,
                    per_step=per_step, calls=calls, wall_ms_median_traced=statistics.median(walls),
                    hlo_instructions_with_op_name=len(op_names(hlo)))
     with open(os.path.join(out, "profile_summary.json"), "w") as fh:
@@ -186,12 +187,13 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     ap.add_argument("--depthwise", choices=("conv", "taps"), default="taps")
     ap.add_argument("--no-fast-head", action="store_true", help="generic head path")
+    ap.add_argument("--packed", action="store_true", help="PolicyConfig.packed_weights")
     ap.add_argument("--out", required=True, help="trace + summary directory")
     a = ap.parse_args(argv)
     if a.calls < 1 or a.batch < 1:
         ap.error("--calls and --batch must be >= 1")
     config = a.config if a.config != "auto" else ("small" if jax.devices()[0].platform == "cpu" else "full")
-    s = profile(config, a.batch, a.per_step, a.calls, a.out, a.dtype, a.depthwise, a.warmup, a.depth, not a.no_fast_head)
+    s = profile(config, a.batch, a.per_step, a.calls, a.out, a.dtype, a.depthwise, a.warmup, a.depth, not a.no_fast_head, a.packed)
     print(table(s))
     print(f"wrote {os.path.join(a.out, 'profile_summary.json')}", file=sys.stderr)
     return 0

@@ -1,0 +1,41 @@
+"""dem_jax.packing and PolicyConfig.packed_weights: one buffer per dtype, same tree, same actions."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax.packing import ALIGN, pack, unpack
+from dem_jax.policy import Policy, PolicyConfig
+
+TINY = dict(vision_encoder="convnext_test", image_size=32, head_dims=(32, 2, 4), chunk=4, proprio_dim=5,
+            action_dim=3, language_kind="none")
+
+
+def test_pack_roundtrip_inside_jit():
+    rng = np.random.default_rng(0)
+    tree = {"a": {"k": rng.normal(size=(3, 5)).astype(np.float32), "b": np.arange(7, dtype=np.int32)},
+            "c": [jnp.asarray(rng.normal(size=(2, 2, 3)), jnp.bfloat16), jnp.float32(2.5) * jnp.ones(())]}
+    bufs, layout = pack(tree)
+    assert sorted(bufs) == ["bfloat16", "float32", "int32"] and all(b.ndim == 1 for b in bufs.values())
+    assert all(off % ALIGN == 0 for _, off, _ in layout[1])
+    back = jax.jit(lambda b: unpack(b, layout))(bufs)
+    for x, y in zip(jax.tree.leaves(tree), jax.tree.leaves(back)):
+        assert x.shape == y.shape and jnp.dtype(x.dtype) == y.dtype
+        np.testing.assert_array_equal(np.asarray(x, np.float32), np.asarray(y, np.float32))
+    assert pack(tree)[1] == layout and hash(layout) == hash(pack(tree)[1])
+
+
+def test_packed_policy_same_actions_few_arguments():
+    base = Policy.create(PolicyConfig(**TINY), jax.random.key(2))
+    base.params["head"] = jax.tree.map(lambda x: x + 0.05, base.params["head"])
+    packed = Policy(PolicyConfig(**TINY, packed_weights=True), base.params, base.normalizers, base.language)
+    rng = np.random.default_rng(1)
+    imgs, st = rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(2, 5)).astype(np.float32)
+    z0 = jax.random.normal(jax.random.key(3), (2, 4, 3))
+    a, b = base.act(imgs, st, "x", z0=z0), packed.act(imgs, st, "x", z0=z0)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert len(jax.tree.leaves(packed.call_params())) <= 3 < len(jax.tree.leaves(base.call_params()))
+    assert packed.call_params() is packed.call_params()  # packed once, not per call
+    packed.params = {**packed.params, "head": jax.tree.map(lambda x: 1.1 * x, packed.params["head"])}
+    base.params = packed.params  # new weights: re-packed, same compiled program
+    np.testing.assert_array_equal(np.asarray(packed.act(imgs, st, "x", z0=z0)), np.asarray(base.act(imgs, st, "x", z0=z0)))
+    assert packed.trace_count == 1
