@@ -1,0 +1,46 @@
+#!/bin/bash
+# One lent-GPU session of docs/performance.md, as consecutive device calls (a machine goes back after ~30 s idle).
+# Prepare here first:
+#   ../shared/tools/device-wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh ml-collections av
+#   (then repack .whl/g* into groups of <= 57 MB: each call carries the repo + one group + .gpu)
+#   python benchmarks/device_assets.py
+# Device calls (carry [".whl/gN", ".gpu"]):   bash benchmarks/gpu_run.sh STEP N
+#   infer 1   inference A/B (fast head, packed weights, generic) + profiles; no mujoco needed
+#   train 2   the full dem.py train step at batch 64 (synthetic batch re-used) + a 60-step train.py run -> /root/ck
+#   wheels 3  copy a wheel group only
+#   sim 4     install all wheels, then envs.bench (JAX impl; Warp impl opt-in)
+#   demos     demonstrations at 256^2 and the closed-loop evaluation of /root/ck
+# Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
+export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
+mkdir -p /root/work /root/whl
+say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
+run() { say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module " | tee -a "$OUT/log.txt"; }
+step=$1; group=$2
+[ -n "$group" ] && cp .whl/g"$group"/* /root/whl/
+case "$step" in
+  infer)
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
+    run python -m dem_jax.bench latency --config full --json "$OUT/lat_fast.json"
+    run python -m dem_jax.bench latency --config full --packed --json "$OUT/lat_packed.json"
+    run python -m dem_jax.bench latency --config full --no-fast-head --rows cached --json "$OUT/lat_generic.json"
+    run python -m dem_jax.profiling --config full --packed --calls 30 --out /root/work/prof
+    cp /root/work/prof/profile_summary.json "$OUT/prof_packed.json"; gzip -c /root/work/prof/hlo.txt > "$OUT/hlo_packed.txt.gz"
+    run timeout 150 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 20 --iters 100 --json "$OUT/lat_batch.json" ;;
+  train)
+    python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site /root/whl/ml_collections*.whl
+    run python -m dem_jax.training.bench --config dem.py:synthetic --config.model.language_checkpoint=random --steps 10 --json "$OUT/train_bench.json"
+    run python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=60 --config.checkpoint.every=60 --config.checkpoint.async_save=False --config.log.every=10
+    cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
+  wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
+  sim)
+    (cd /root/whl && for f in *.part00; do w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
+    run timeout 200 python -m envs.bench --worlds 1024 --resolution 256 --steps 16
+    run timeout 150 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only
+    run timeout 150 python -m envs.bench --worlds 1024 --resolution 256 --steps 48 --impl warp ;;
+  demos)
+    run timeout 240 python -m envs.collect --tasks TurnOnMicrowave --episodes 256 --resolution 256 --num-worlds 256 --out /root/data
+    run timeout 330 python evaluate.py --checkpoint /root/ck --tasks TurnOnMicrowave --episodes 100 --num-envs 100 --resolution 256 --videos 0 --out /root/ev
+    cp /root/ev/results.json "$OUT/eval_results.json" ;;
+  *) echo "usage: bash benchmarks/gpu_run.sh infer|train|wheels|sim|demos [wheel group]"; exit 2 ;;
+esac
