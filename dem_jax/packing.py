@@ -22,6 +22,11 @@ import numpy as np
 ALIGN = 16
 
 
+def _padded(n: int) -> int:
+    """``n`` rounded up to a multiple of :data:`ALIGN`."""
+    return -(-n // ALIGN) * ALIGN
+
+
 def pack(tree: Any) -> tuple[dict[str, jax.Array], tuple]:
     """-> (``{dtype name: 1-D buffer}``, layout). Leaves must be arrays (jax or numpy)."""
     leaves, treedef = jax.tree.flatten(tree)
@@ -31,7 +36,7 @@ def pack(tree: Any) -> tuple[dict[str, jax.Array], tuple]:
         name = jnp.dtype(x.dtype).name
         off = sizes.get(name, 0)
         spec.append((name, off, tuple(int(d) for d in x.shape)))
-        sizes[name] = off + -(-int(np.prod(x.shape, dtype=np.int64)) // ALIGN) * ALIGN
+        sizes[name] = off + _padded(int(np.prod(x.shape, dtype=np.int64)))
     bufs = {}
     for name, total in sizes.items():
         parts = []
@@ -39,7 +44,7 @@ def pack(tree: Any) -> tuple[dict[str, jax.Array], tuple]:
             if n != name:
                 continue
             flat = jnp.ravel(jnp.asarray(x))
-            pad = -(-flat.size // ALIGN) * ALIGN - flat.size
+            pad = _padded(flat.size) - flat.size
             parts.append(jnp.pad(flat, (0, pad)) if pad else flat)
         bufs[name] = jnp.concatenate(parts) if len(parts) > 1 else parts[0]
         assert bufs[name].size == total

@@ -36,7 +36,6 @@ _FOLD = ((re.compile(r"layers_\d+"), "layers_*"), (re.compile(r"blocks/\d+"), "b
 
 _CALLS = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?calls=%?([\w.\-]+)")
 _COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
-_OPNAME = re.compile(r'op_name="([^"]*)"')
 
 
 def op_names(hlo_text: str) -> dict[str, str]:
@@ -153,11 +152,12 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
             t0 = time.perf_counter()
             pol.act(imgs, state, INSTRUCTION, rng=keys[warmup + i]).block_until_ready()
             walls.append((time.perf_counter() - t0) * 1e3)
-    summary = summarise(device_events(load_trace(out)), op_names(hlo), calls, depth, kernels=True)
+    names = op_names(hlo)
+    summary = summarise(device_events(load_trace(out)), names, calls, depth, kernels=True)
     dev = jax.devices()[0]
     summary.update(fast_head=fast_head, packed=packed, device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", config=config, batch=batch,
                    per_step=per_step, calls=calls, wall_ms_median_traced=statistics.median(walls),
-                   hlo_instructions_with_op_name=len(op_names(hlo)))
+                   hlo_instructions_with_op_name=len(names))
     with open(os.path.join(out, "profile_summary.json"), "w") as fh:
         json.dump(summary, fh, indent=1)
     return summary
