@@ -5,8 +5,10 @@
 #   (then repack .whl/g* into groups of <= 57 MB: each call carries the repo + one group + .gpu)
 #   python benchmarks/device_assets.py
 # Device calls (carry [".whl/gN", ".gpu"]):   bash benchmarks/gpu_run.sh STEP N
-#   infer 1   inference A/B (fast head, packed weights, generic) + profiles; no mujoco needed
-#   train 2   the full dem.py train step at batch 64 (synthetic batch re-used) + a 60-step train.py run -> /root/ck
+#   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
+#             its profile; no mujoco needed
+#   train 2   batch 8/32/128 throughput of the fastest variant, the full dem.py train step at batch 64
+#             (synthetic batch re-used) + a 60-step train.py run -> /root/ck
 #   wheels 3  copy a wheel group only
 #   sim 4     install all wheels, then envs.bench (JAX impl; Warp impl opt-in)
 #   demos     demonstrations at 256^2 and the closed-loop evaluation of /root/ck
@@ -20,16 +22,26 @@ step=$1; group=$2
 case "$step" in
   infer)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
-    run python -m dem_jax.bench latency --config full --json "$OUT/lat_fast.json"
-    run python -m dem_jax.bench latency --config full --packed --json "$OUT/lat_packed.json"
-    run python -m dem_jax.bench latency --config full --no-fast-head --rows cached --json "$OUT/lat_generic.json"
-    run python -m dem_jax.profiling --config full --packed --calls 30 --out /root/work/prof
-    cp /root/work/prof/profile_summary.json "$OUT/prof_packed.json"; gzip -c /root/work/prof/hlo.txt > "$OUT/hlo_packed.txt.gz"
-    run timeout 150 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 20 --iters 100 --json "$OUT/lat_batch.json" ;;
+    run timeout 280 python -m dem_jax.bench latency --config full --rows cached --json "$OUT/lat_cached.json" \
+      --variants taps,taps+packed,taps+matmul+packed,pallas+matmul+packed,pallas_mlp+matmul+packed
+    best=$(python - "$OUT/lat_cached.json" <<'PY'
+import json, sys
+rows = [r for r in json.load(open(sys.argv[1]))["rows"] if r.get("median_ms") == r.get("median_ms") and "error" not in r]
+print(min(rows, key=lambda r: r["median_ms"])["variant"] if rows else "taps")
+PY
+)
+    echo "$best" > /root/work/best.txt; say "fastest cached variant: $best"
+    run timeout 170 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
+      --variants "taps,$best"
+    run timeout 110 python -m dem_jax.profiling --config full --variant "$best" --calls 30 --out /root/work/prof
+    cp /root/work/prof/profile_summary.json "$OUT/prof_best.json" ;;
   train)
     python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site /root/whl/ml_collections*.whl
-    run python -m dem_jax.training.bench --config dem.py:synthetic --config.model.language_checkpoint=random --steps 10 --json "$OUT/train_bench.json"
-    run python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=60 --config.checkpoint.every=60 --config.checkpoint.async_save=False --config.log.every=10
+    best=$(cat /root/work/best.txt 2>/dev/null || echo taps)
+    run timeout 130 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 10 \
+      --iters 50 --variants "$best" --json "$OUT/lat_batch.json"
+    run timeout 170 python -m dem_jax.training.bench --config dem.py:synthetic --config.model.language_checkpoint=random --steps 10 --json "$OUT/train_bench.json"
+    run timeout 280 python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=60 --config.checkpoint.every=60 --config.checkpoint.async_save=False --config.log.every=10
     cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
   wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
   sim)

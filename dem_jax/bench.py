@@ -30,8 +30,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax.policy import Policy, PolicyConfig
+from dem_jax.vision.convnext import DEPTHWISE_IMPLS, DOWNSAMPLE_IMPLS
 
 INSTRUCTION = "open the left drawer"
+#: ``packedsmall``: weights of at most this many elements are packed (biases, norms, depthwise kernels)
+SMALL = 32768
 
 
 def _configs(name: str) -> tuple[PolicyConfig, dict]:
@@ -94,17 +97,44 @@ def time_calls(fn, warmup: int, iters: int) -> tuple[list[float], float | None]:
     return times, power.mean_w
 
 
+def parse_variant(spec: str) -> dict:
+    """``"taps"`` / ``"pallas_mlp+matmul+packed"`` / ``"taps+generic"`` -> bench_policy keyword arguments.
+
+    ``+``-joined tokens: a depthwise impl (``vision.convnext.DEPTHWISE_IMPLS``; default taps), ``matmul``
+    (stem / downsample as matmuls), ``packed`` (packed weights), ``packedsmall`` (only weights of <=
+    :data:`SMALL` elements packed, the matmul weights passed separately), ``generic`` (no fast head).
+    """
+    out = dict(depthwise="taps", downsample="conv", packed=False, fast_head=True)
+    for tok in filter(None, spec.split("+")):
+        if tok in DEPTHWISE_IMPLS:
+            out["depthwise"] = tok
+        elif tok == "matmul":
+            out["downsample"] = "matmul"
+        elif tok == "packed":
+            out["packed"] = True
+        elif tok == "packedsmall":
+            out["packed"] = SMALL
+        elif tok == "generic":
+            out["fast_head"] = False
+        else:
+            raise ValueError(f"unknown variant token {tok!r} in {spec!r}: expected one of {DEPTHWISE_IMPLS}, "
+                             "matmul, packed, packedsmall, generic")
+    return out
+
+
 def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
                  depthwise: str = "taps", base: Policy | None = None, fast_head: bool = True,
-                 packed: bool = False) -> Policy:
+                 packed: bool | int = False, downsample: str = "conv") -> Policy:
     """The benchmark policy of ``config`` (random weights, head branches opened so every layer works).
 
     ``per_step``: the language encoder runs inside the call. ``base``: reuse its params/encoder.
     ``fast_head``: :attr:`PolicyConfig.fast_head` (precomputed modulations, one K|V matmul); ``packed``:
-    :attr:`PolicyConfig.packed_weights`.
+    :attr:`PolicyConfig.packed_weights` (True), or an int: pack only weights of <= that many elements;
+    ``depthwise`` / ``downsample``: the ConvNeXt implementations
+    (:attr:`PolicyConfig.vision_depthwise` / ``vision_downsample``; same weights).
     """
     cfg, lang_kw = _configs(config)
-    cfg.inference_dtype, cfg.language_vocab, cfg.vision_depthwise = dtype, vocab, depthwise
+    cfg.inference_dtype, cfg.language_vocab = dtype, vocab
     if base is None:
         from dem_jax.language import make_language_encoder
         # the per-step row runs the language encoder inside the call: in the inference dtype too
@@ -114,23 +144,26 @@ def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int
         # open the zero-initialised branches so every layer does real work on non-trivial values
         base.params["head"] = jax.tree.map(lambda x: x + 0.01, base.params["head"])
     cfg_m = PolicyConfig(**{**cfg.to_dict(), "language_per_step": per_step, "fast_head": fast_head,
-                                       "packed_weights": packed})
+                            "packed_weights": bool(packed), "vision_depthwise": depthwise,
+                            "vision_downsample": downsample,
+                            "packed_max_elems": None if isinstance(packed, bool) else int(packed)})
     return Policy(cfg_m, base.params, base.normalizers, base.language)
 
 
 def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int = 100, iters: int = 300,
             dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
             depthwise: str = "taps", modes: tuple[bool, ...] = (False, True), fast_head: bool = True,
-            on_row=None, packed: bool = False) -> list[dict]:
+            on_row=None, packed: bool | int = False, downsample: str = "conv", base: Policy | None = None,
+            variant: str = "") -> list[dict]:
     """Benchmark rows (one per mode and batch size); see the module docstring.
 
     ``modes``: which rows, False = cached, True = per-step. ``on_row(rows)`` is called after each row
-    (so a run cut short keeps what it measured).
+    (so a run cut short keeps what it measured). ``base``: a policy whose weights are reused (several
+    variants in one process); ``variant``: a label stored in each row.
     """
     rows = []
-    base = None
     for per_step in modes:
-        pol = bench_policy(config, per_step, dtype, seed, vocab, depthwise, base, fast_head, packed)
+        pol = bench_policy(config, per_step, dtype, seed, vocab, depthwise, base, fast_head, packed, downsample)
         base, cfg = pol, pol.config
         for b in batches:
             rng = np.random.default_rng(seed)
@@ -143,7 +176,7 @@ def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int 
             compile_s = time.perf_counter() - t0
             times, power = time_calls(lambda i: pol.act(imgs, state, INSTRUCTION, rng=keys[i]), warmup, iters)
             med = statistics.median(times)
-            rows.append({"system": "DEM, per-step" if per_step else "DEM, cached", "batch": b,
+            rows.append({"system": "DEM, per-step" if per_step else "DEM, cached", "variant": variant, "batch": b,
                          "median_ms": med, "p90_ms": float(np.percentile(times, 90)), "calls_per_s": 1000.0 / med,
                          "samples_per_s": b * 1000.0 / med, "power_w": power,
                          "j_per_call": None if power is None else power * med / 1e3, "first_call_s": compile_s,
@@ -155,12 +188,15 @@ def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int 
 
 def markdown(rows: list[dict], device: str) -> str:
     lines = [f"Policy latency on {device} (bf16, random weights)", "",
-             "| system | batch | median ms | p90 ms | calls/s | samples/s | power W | J/call |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| system | variant | batch | median ms | p90 ms | calls/s | samples/s | power W | J/call |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        if r.get("error"):
+            lines.append(f"| error | {r['variant']} | - | {r['error'][:80]} | | | | | |")
+            continue
         pw = "n/a" if r["power_w"] is None else f"{r['power_w']:.0f}"
         j = "n/a" if r["j_per_call"] is None else f"{r['j_per_call']:.2f}"
-        lines.append(f"| {r['system']} | {r['batch']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | "
+        lines.append(f"| {r['system']} | {r.get('variant') or 'default'} | {r['batch']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | "
                      f"{r['calls_per_s']:.1f} | {r['samples_per_s']:.1f} | {pw} | {j} |")
     return "\n".join(lines)
 
@@ -176,10 +212,17 @@ def main(argv=None) -> int:
     lat.add_argument("--iters", type=int, default=300)
     lat.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     lat.add_argument("--vocab", default=None, help="WordPiece vocab.txt (default: MiniLM's)")
-    lat.add_argument("--depthwise", choices=("conv", "taps"), default="taps",
+    lat.add_argument("--depthwise", choices=DEPTHWISE_IMPLS, default="taps",
                      help="ConvNeXt depthwise-conv implementation (same weights)")
+    lat.add_argument("--downsample", choices=DOWNSAMPLE_IMPLS, default="conv",
+                     help="ConvNeXt stem / downsample convs (same weights)")
+    lat.add_argument("--variants", default=None,
+                     help="comma list of variants timed one after another in this process, e.g. "
+                          "'taps,taps+packed,pallas_mlp+matmul+packed' (tokens: a depthwise impl, matmul, packed, "
+                          "generic); overrides --depthwise/--downsample/--no-packed/--no-fast-head")
     lat.add_argument("--no-fast-head", action="store_true", help="generic head path (PolicyConfig.fast_head=False)")
-    lat.add_argument("--packed", action="store_true", help="weights as one buffer per dtype (PolicyConfig.packed_weights)")
+    lat.add_argument("--no-packed", action="store_true",
+                     help="one jit argument per weight array (PolicyConfig.packed_weights=False)")
     lat.add_argument("--rows", choices=("both", "cached", "per-step"), default="both", help="which rows to time")
     lat.add_argument("--json", default="latency.json", help="output JSON path")
     args = ap.parse_args(argv)
@@ -191,16 +234,39 @@ def main(argv=None) -> int:
     config = args.config if args.config != "auto" else ("small" if dev.platform == "cpu" else "full")
     modes = {"both": (False, True), "cached": (False,), "per-step": (True,)}[args.rows]
 
+    if args.variants:
+        try:
+            variants = [(v, parse_variant(v)) for v in args.variants.split(",") if v]
+        except ValueError as e:
+            ap.error(str(e))
+    else:
+        variants = [("", dict(depthwise=args.depthwise, downsample=args.downsample, packed=not args.no_packed,
+                              fast_head=not args.no_fast_head))]
+    done: list[dict] = []
+
     def save(rows):
-        r = rows[-1]
-        print(f"[bench] {r['system']} batch {r['batch']}: {r['median_ms']:.3f} ms median", file=sys.stderr, flush=True)
+        if rows:
+            r = rows[-1]
+            print(f"[bench] {r['variant'] or 'default'} {r['system']} batch {r['batch']}: {r['median_ms']:.3f} ms "
+                  "median", file=sys.stderr, flush=True)
         with open(args.json, "w") as fh:
-            json.dump({"device": device, "config": config, "dtype": args.dtype, "depthwise": args.depthwise,
-                       "fast_head": not args.no_fast_head, "packed_weights": args.packed,
-                       "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}, fh, indent=2)
-    rows = latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, depthwise=args.depthwise,
-                   modes=modes, fast_head=not args.no_fast_head, on_row=save, packed=args.packed)
-    print(markdown(rows, device))
+            json.dump({"device": device, "jax": jax.__version__, "config": config, "dtype": args.dtype,
+                       "depthwise": args.depthwise, "downsample": args.downsample,
+                       "fast_head": not args.no_fast_head, "packed_weights": not args.no_packed,
+                       "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": done + rows}, fh, indent=2)
+    base = bench_policy(config, False, args.dtype, vocab=args.vocab)  # one set of weights for every variant
+    for label, kw in variants:
+        try:
+            done += latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, modes=modes,
+                            on_row=save, base=base, variant=label, **kw)
+        except Exception as e:  # noqa: BLE001  one variant failing (e.g. a kernel that does not compile) is a result
+            if len(variants) == 1:
+                raise
+            msg = f"{type(e).__name__}: {str(e)[:2000]}"
+            print(f"[bench] variant {label} failed: {msg}", file=sys.stderr, flush=True)
+            done.append({"system": "error", "variant": label, "error": msg})
+            save([])
+    print(markdown(done, device))
     print(f"wrote {args.json}", file=sys.stderr)
     return 0
 

@@ -9,6 +9,9 @@ program reads each weight at its offset.
     tree2 = unpack(bufs, layout)     # same structure, shapes, dtypes and values as tree
 
 ``layout`` is hashable (treedef + per-leaf (dtype, offset, shape)); equal trees give equal layouts.
+``pack(tree, max_elems=N)`` packs only leaves of <= N elements and passes the larger ones as they are
+(``bufs["separate"]``, a list): on the GPU a weight sliced out of a buffer is copied first when a library
+call (cuBLAS, cuDNN) consumes it, which large matmul weights are.
 """
 from __future__ import annotations
 
@@ -27,12 +30,21 @@ def _padded(n: int) -> int:
     return -(-n // ALIGN) * ALIGN
 
 
-def pack(tree: Any) -> tuple[dict[str, jax.Array], tuple]:
-    """-> (``{dtype name: 1-D buffer}``, layout). Leaves must be arrays (jax or numpy)."""
+SEPARATE = "separate"
+
+
+def pack(tree: Any, max_elems: int | None = None) -> tuple[dict[str, Any], tuple]:
+    """-> (``{dtype name: 1-D buffer}`` [+ ``"separate": [large leaves]``], layout). Leaves must be arrays
+    (jax or numpy); ``max_elems``: leaves with more elements stay separate (None: pack every leaf)."""
     leaves, treedef = jax.tree.flatten(tree)
     sizes: dict[str, int] = {}
     spec = []
+    separate = []
     for x in leaves:
+        if max_elems is not None and int(np.prod(x.shape, dtype=np.int64)) > max_elems:
+            spec.append((SEPARATE, len(separate), tuple(int(d) for d in x.shape)))
+            separate.append(jnp.asarray(x))
+            continue
         name = jnp.dtype(x.dtype).name
         off = sizes.get(name, 0)
         spec.append((name, off, tuple(int(d) for d in x.shape)))
@@ -48,6 +60,8 @@ def pack(tree: Any) -> tuple[dict[str, jax.Array], tuple]:
             parts.append(jnp.pad(flat, (0, pad)) if pad else flat)
         bufs[name] = jnp.concatenate(parts) if len(parts) > 1 else parts[0]
         assert bufs[name].size == total
+    if separate:
+        bufs[SEPARATE] = separate
     return bufs, (treedef, tuple(spec))
 
 
@@ -56,6 +70,9 @@ def unpack(bufs: dict[str, jax.Array], layout: tuple) -> Any:
     treedef, spec = layout
     leaves = []
     for name, off, shape in spec:
+        if name == SEPARATE:
+            leaves.append(bufs[SEPARATE][off])
+            continue
         n = int(np.prod(shape, dtype=np.int64))
         leaves.append(jax.lax.slice(bufs[name], (off,), (off + n,)).reshape(shape))
     return jax.tree.unflatten(treedef, leaves)

@@ -74,9 +74,13 @@ class PolicyConfig:
     language_per_step: bool = False
     nfe: int = 1
     head_dims: tuple | None = None  # (d, depth, heads) overriding head_size (small test heads)
-    vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise impl: "taps" (fused, faster on GPU) | "conv"
+    vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise impl: "taps" (fused, faster on GPU) | "conv" |
+    #   inference-only Pallas kernels "pallas" (dwconv + LN) | "pallas_mlp" (+ both matmuls with fused epilogues)
+    vision_downsample: str = "conv"  # ConvNeXt stem / downsample convs: "conv" (cuDNN on GPU) | "matmul"
     fast_head: bool = True  # inference: AdaLN modulations precomputed at load, one K|V matmul for all blocks
-    packed_weights: bool = False  # inference: vision/head weights passed as one buffer per dtype (fewer jit args)
+    packed_weights: bool = True  # inference: vision/head weights passed as one buffer per dtype (fewer jit args;
+    #   H200 run D: cached call 3.40 -> 2.70 ms, per-step 6.43 -> 4.79 ms, same actions)
+    packed_max_elems: int | None = None  # with packed_weights: pack only weights of <= this many elements
 
     @classmethod
     def from_dict(cls, d: dict, ignore_unknown: bool = False) -> "PolicyConfig":
@@ -131,9 +135,12 @@ class Policy:
         stage = {"stage3": 3, "final": "final"}.get(c.vision_feature_stage)
         if stage is None:
             raise ValueError(f"vision_feature_stage must be 'stage3' or 'final', got {c.vision_feature_stage!r}")
-        dw = {"depthwise": c.vision_depthwise} if c.vision_encoder.startswith(("dinov3_convnext", "convnext")) else {}
+        convnext = c.vision_encoder.startswith(("dinov3_convnext", "convnext"))
+        dw = {"depthwise": c.vision_depthwise, "downsample": c.vision_downsample} if convnext else {}
         self.vision = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.inference_dtype), out_stage=stage,
                                    **dw)
+        if convnext and c.vision_depthwise.startswith("pallas"):  # the Pallas kernels have no gradients
+            dw["depthwise"] = "taps"
         self.vision_train = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.train_vision_dtype),
                                          out_stage=stage, **dw)
         self.language = language
@@ -175,7 +182,7 @@ class Policy:
         if config.vision_checkpoint:
             vis = pol.vision.load(config.vision_checkpoint)
         else:
-            vis = pol.vision.init(k_vis, config.image_size)
+            vis = pol.vision_train.init(k_vis, config.image_size)  # same params; never the Pallas kernels
         params = {"vision": vis, "head": init_head(pol.head, k_head)["params"]}
         if language is not None and not config.freeze_language and language.params:
             params["language"] = language.params
@@ -234,14 +241,16 @@ class Policy:
 
     def call_params(self) -> dict:
         """What ``act`` passes to the jitted function: :meth:`inference_params`, or with
-        ``config.packed_weights`` its vision / head / head_fast weights packed into one buffer per dtype
+        ``config.packed_weights`` its vision / head / head_fast (and, per-step, language) weights packed into
+        one buffer per dtype
         (:mod:`dem_jax.packing`; unpacked inside the program, same numbers)."""
         ip = self.inference_params()
         if not self.config.packed_weights:
             return ip
         if self._packed is None or self._packed[0] is not ip:
-            sub = {k: ip[k] for k in ("vision", "head", "head_fast") if k in ip}
-            bufs, layout = pack(sub)
+            names = ("vision", "head", "head_fast") + (("language",) if self.config.language_per_step else ())
+            sub = {k: ip[k] for k in names if k in ip}
+            bufs, layout = pack(sub, self.config.packed_max_elems)
             if self._packed is not None and self._packed[2] != layout:
                 self._act_jit = jax.jit(self._act_impl, static_argnames=("nfe",))  # a new tree: retrace
             self._packed = (ip, {"packed": bufs}, layout)
@@ -262,6 +271,8 @@ class Policy:
         if "packed" in params:
             params = unpack(params["packed"], self._packed[2])
         if lang_ids is not None:
+            if lang_params is None:  # packed with the other weights
+                lang_params = params["language"]
             lang_tokens, lang_mask = self.language.apply(lang_params, lang_ids, lang_mask)
         vis = self.encode_vision(params["vision"], images)
         b = images.shape[0]
@@ -350,7 +361,7 @@ class Policy:
             ids, mask = self.language.tokenize(texts)
             ids = np.pad(ids, ((0, 0), (0, self.language.max_tokens - ids.shape[1])))
             mask = np.pad(mask, ((0, 0), (0, self.language.max_tokens - mask.shape[1])))
-            lp = self.inference_params()["language"]
+            lp = None if self.config.packed_weights else self.inference_params()["language"]
             return self._broadcast(dict(lang_ids=jnp.asarray(ids), lang_mask=jnp.asarray(mask), lang_params=lp), batch)
         key = tuple(texts)
         if key not in self._tok_cache:  # device arrays per instruction batch (no host work per call)

@@ -127,10 +127,11 @@ def summarise(events: list[dict], names: dict[str, str], calls: int, depth: int 
 
 def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype: str = "bfloat16",
             depthwise: str = "taps", warmup: int = 20, depth: int = 6, fast_head: bool = True,
-            packed: bool = False) -> dict:
+            packed: bool | int = False, downsample: str = "conv") -> dict:
     """Trace ``calls`` calls of the benchmark policy; returns the summary (see module docstring)."""
     from dem_jax.bench import INSTRUCTION, bench_policy
-    pol = bench_policy(config, per_step, dtype=dtype, depthwise=depthwise, fast_head=fast_head, packed=packed)
+    pol = bench_policy(config, per_step, dtype=dtype, depthwise=depthwise, fast_head=fast_head, packed=packed,
+                       downsample=downsample)
     cfg = pol.config
     rng = np.random.default_rng(0)
     imgs = jax.device_put(rng.integers(0, 256, (batch, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), np.uint8))
@@ -155,7 +156,7 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
     names = op_names(hlo)
     summary = summarise(device_events(load_trace(out)), names, calls, depth, kernels=True)
     dev = jax.devices()[0]
-    summary.update(fast_head=fast_head, packed=packed, device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", config=config, batch=batch,
+    summary.update(fast_head=fast_head, packed=packed, depthwise=depthwise, downsample=downsample, device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", config=config, batch=batch,
                    per_step=per_step, calls=calls, wall_ms_median_traced=statistics.median(walls),
                    hlo_instructions_with_op_name=len(names))
     with open(os.path.join(out, "profile_summary.json"), "w") as fh:
@@ -185,15 +186,21 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--depth", type=int, default=6, help="name-stack parts kept per row")
     ap.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
-    ap.add_argument("--depthwise", choices=("conv", "taps"), default="taps")
-    ap.add_argument("--no-fast-head", action="store_true", help="generic head path")
-    ap.add_argument("--packed", action="store_true", help="PolicyConfig.packed_weights")
+    ap.add_argument("--variant", default="taps",
+                    help="the bench variant, e.g. taps, taps+packed, pallas_mlp+matmul+packed "
+                         "(see dem_jax.bench.parse_variant)")
     ap.add_argument("--out", required=True, help="trace + summary directory")
     a = ap.parse_args(argv)
     if a.calls < 1 or a.batch < 1:
         ap.error("--calls and --batch must be >= 1")
+    from dem_jax.bench import parse_variant
+    try:
+        v = parse_variant(a.variant)
+    except ValueError as e:
+        ap.error(str(e))
     config = a.config if a.config != "auto" else ("small" if jax.devices()[0].platform == "cpu" else "full")
-    s = profile(config, a.batch, a.per_step, a.calls, a.out, a.dtype, a.depthwise, a.warmup, a.depth, not a.no_fast_head, a.packed)
+    s = profile(config, a.batch, a.per_step, a.calls, a.out, a.dtype, v["depthwise"], a.warmup, a.depth,
+                v["fast_head"], v["packed"], v["downsample"])
     print(table(s))
     print(f"wrote {os.path.join(a.out, 'profile_summary.json')}", file=sys.stderr)
     return 0

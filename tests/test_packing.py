@@ -25,7 +25,7 @@ def test_pack_roundtrip_inside_jit():
 
 
 def test_packed_policy_same_actions_few_arguments():
-    base = Policy.create(PolicyConfig(**TINY), jax.random.key(2))
+    base = Policy.create(PolicyConfig(**TINY, packed_weights=False), jax.random.key(2))
     base.params["head"] = jax.tree.map(lambda x: x + 0.05, base.params["head"])
     packed = Policy(PolicyConfig(**TINY, packed_weights=True), base.params, base.normalizers, base.language)
     rng = np.random.default_rng(1)
@@ -39,3 +39,34 @@ def test_packed_policy_same_actions_few_arguments():
     base.params = packed.params  # new weights: re-packed, same compiled program
     np.testing.assert_array_equal(np.asarray(packed.act(imgs, st, "x", z0=z0)), np.asarray(base.act(imgs, st, "x", z0=z0)))
     assert packed.trace_count == 1
+
+
+def test_packed_per_step_language_weights_travel_in_the_buffers():
+    from dem_jax.language import BertConfig, make_language_encoder
+    lang = make_language_encoder("bert", random_init=True, config=BertConfig(
+        hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32, add_pooler=False))
+    cfg = {**TINY, "language_kind": "bert", "language_random_init": True, "language_per_step": True}
+    base = Policy.create(PolicyConfig(**cfg, packed_weights=False), jax.random.key(2), language=lang)
+    packed = Policy(PolicyConfig(**cfg, packed_weights=True), base.params, base.normalizers, lang)
+    rng = np.random.default_rng(1)
+    imgs, st = rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(2, 5)).astype(np.float32)
+    z0 = jax.random.normal(jax.random.key(3), (2, 4, 3))
+    np.testing.assert_array_equal(np.asarray(base.act(imgs, st, "open it", z0=z0)),
+                                  np.asarray(packed.act(imgs, st, "open it", z0=z0)))
+    assert packed.language_inputs("open it", 2)["lang_params"] is None
+    assert "language" in packed._packed[0] and len(jax.tree.leaves(packed.call_params())) <= 3
+
+
+def test_pack_keeps_large_leaves_separate():
+    rng = np.random.default_rng(0)
+    tree = {"w": rng.normal(size=(64, 32)).astype(np.float32), "b": rng.normal(size=(32,)).astype(np.float32),
+            "g": jnp.ones((5,), jnp.bfloat16)}
+    bufs, layout = pack(tree, max_elems=100)
+    assert sorted(bufs) == ["bfloat16", "float32", "separate"] and len(bufs["separate"]) == 1
+    assert bufs["float32"].size == 32  # only the bias is packed
+    back = jax.jit(lambda b: unpack(b, layout))(bufs)
+    for x, y in zip(jax.tree.leaves(tree), jax.tree.leaves(back)):
+        np.testing.assert_array_equal(np.asarray(x, np.float32), np.asarray(y, np.float32))
+    pol = Policy.create(PolicyConfig(**TINY, packed_weights=True, packed_max_elems=256), jax.random.key(2))
+    n_sep = len(pol.call_params()["packed"]["separate"])
+    assert 0 < n_sep < len(jax.tree.leaves(pol.call_params())) < len(jax.tree.leaves(pol.inference_params()))

@@ -93,7 +93,7 @@ class VisionSpec:
 
 def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
                  out_stage: int | str = 3, config: ConvNeXtConfig | ViTConfig | None = None,
-                 depthwise: str = "conv", **overrides) -> VisionSpec:
+                 depthwise: str = "conv", downsample: str = "conv", **overrides) -> VisionSpec:
     """Build a vision encoder by name (:data:`NAMES`).
 
     Args:
@@ -101,7 +101,9 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
       dtype: compute dtype (e.g. ``jnp.bfloat16``); params stay float32, outputs float32.
       out_stage: ConvNeXt stage returned as tokens (1-based; default 3) or ``"final"``.
       config: explicit architecture (overrides the named size); ``overrides``: config fields.
-      depthwise: ConvNeXt 7x7 depthwise-conv implementation, ``"conv"`` or ``"taps"`` (same params).
+      depthwise: ConvNeXt 7x7 depthwise-conv implementation (``convnext.DEPTHWISE_IMPLS``; same params;
+        ``"pallas"`` / ``"pallas_mlp"`` are inference-only). downsample: ConvNeXt stem / downsample convs,
+        ``"conv"`` or ``"matmul"`` (same params).
     """
     if name not in NAMES:
         raise ValueError(f"unknown vision encoder {name!r}; choose from {NAMES}")
@@ -115,7 +117,7 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
         module = DINOv3ViT(config, dtype=dtype)
         dim = config.hidden_size
     else:
-        module = ConvNeXt(config, out_stage=out_stage, dtype=dtype, depthwise=depthwise)
+        module = ConvNeXt(config, out_stage=out_stage, dtype=dtype, depthwise=depthwise, downsample=downsample)
         dim = config.hidden_sizes[-1 if out_stage == "final" else out_stage - 1]
     spec = VisionSpec(name, config, module, dim, image_size)
     spec.num_tokens()  # validates image_size against the stride

@@ -87,7 +87,47 @@ def _ln(eps, dtype, name):
     return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=dtype, name=name)
 
 
-DEPTHWISE_IMPLS = ("conv", "taps")
+#: "conv": grouped lax.conv; "taps": 49 fused shifted multiply-adds; "pallas": one Pallas kernel for the
+#: depthwise conv + LayerNorm; "pallas_mlp": that kernel plus the two pointwise matmuls with GELU / layer
+#: scale + residual in their epilogues (:mod:`dem_jax.vision.convnext_pallas`). Same params for all.
+DEPTHWISE_IMPLS = ("conv", "taps", "pallas", "pallas_mlp")
+#: "conv": the stem / downsample convs as lax.conv (cuDNN on GPU); "matmul": the same non-overlapping
+#: patches as one reshape + matmul (no library call splitting the program's CUDA graphs). Same params.
+DOWNSAMPLE_IMPLS = ("conv", "matmul")
+
+
+class _Params(nn.Module):
+    """Declares params ``specs = ((name, shape, init), ...)`` under this module's name; returns them."""
+
+    specs: tuple
+
+    @nn.compact
+    def __call__(self):
+        return {name: self.param(name, init, shape) for name, shape, init in self.specs}
+
+
+def _dense_params(din, dout, name):
+    return _Params((("kernel", (din, dout), nn.initializers.lecun_normal()),
+                    ("bias", (dout,), nn.initializers.zeros)), name=name)()
+
+
+class PatchConv(nn.Module):
+    """Non-overlapping ``k x k`` / stride ``k`` conv (VALID) as reshape + matmul; params of ``nn.Conv``
+    (``kernel [k, k, Cin, Cout]``, ``bias [Cout]``). ``__call__(x [B, H, W, Cin]) -> [B, H/k, W/k, Cout]``."""
+
+    features: int
+    size: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        b, h, w, cin = x.shape
+        k = self.size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, cin, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        x = x.astype(self.dtype).reshape(b, h // k, k, w // k, k, cin).transpose(0, 1, 3, 2, 4, 5)
+        y = x.reshape(b, h // k, w // k, k * k * cin) @ kernel.astype(self.dtype).reshape(k * k * cin, -1)
+        return y + bias.astype(self.dtype)
 
 
 class DepthwiseConv7(nn.Module):
@@ -131,6 +171,8 @@ class ConvNeXtBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x):
+        if self.depthwise in ("pallas", "pallas_mlp"):
+            return self._pallas(x)
         if self.depthwise == "taps":
             h = DepthwiseConv7(self.dim, self.dtype, name="depthwise_conv")(x)
         else:
@@ -143,6 +185,29 @@ class ConvNeXtBlock(nn.Module):
         gamma = self.param("gamma", nn.initializers.constant(self.gamma_init), (self.dim,))
         return x + h * gamma.astype(h.dtype)
 
+    def _pallas(self, x):
+        from dem_jax.vision import convnext_pallas as kp
+        c, dt = self.dim, self.dtype
+        dw = _Params((("kernel", (7, 7, 1, c), nn.initializers.lecun_normal()),
+                      ("bias", (c,), nn.initializers.zeros)), name="depthwise_conv")()
+        ln = _Params((("scale", (c,), nn.initializers.ones), ("bias", (c,), nn.initializers.zeros)),
+                     name="layer_norm")()
+        fc1, fc2 = _dense_params(c, 4 * c, "pointwise_conv1"), _dense_params(4 * c, c, "pointwise_conv2")
+        gamma = self.param("gamma", nn.initializers.constant(self.gamma_init), (c,))
+        x = x.astype(dt)
+        cast = lambda t: t.astype(dt)  # noqa: E731
+        h = kp.dwconv_ln(x, cast(dw["kernel"]), cast(dw["bias"]), cast(ln["scale"]), cast(ln["bias"]), self.eps)
+        shape = h.shape
+        h = h.reshape(-1, c)
+        if self.depthwise == "pallas":  # XLA matmuls
+            h = nn.gelu(h @ cast(fc1["kernel"]) + cast(fc1["bias"]), approximate=False)
+            h = h @ cast(fc2["kernel"]) + cast(fc2["bias"])
+            return x + (h * cast(gamma)).reshape(shape)
+        h = kp.matmul_bias_gelu(h, cast(fc1["kernel"]), cast(fc1["bias"]))
+        out = kp.matmul_bias_scale_residual(h, cast(fc2["kernel"]), cast(fc2["bias"]), cast(gamma),
+                                            x.reshape(-1, c))
+        return out.reshape(shape)
+
 
 class ConvNeXtStage(nn.Module):
     """Downsampling (stem: conv4x4/4 + LN; later: LN + conv2x2/2) then ``depth`` blocks. NHWC."""
@@ -151,19 +216,21 @@ class ConvNeXtStage(nn.Module):
     config: ConvNeXtConfig
     dtype: Any = jnp.float32
     depthwise: str = "conv"
+    downsample: str = "conv"
 
     @nn.compact
     def __call__(self, x):
         c = self.config
         dim, eps = c.hidden_sizes[self.index], c.layer_norm_eps
-        if self.index == 0:
-            x = nn.Conv(dim, (4, 4), strides=(4, 4), padding="VALID", dtype=self.dtype,
-                        name="downsample_conv")(x)
-            x = _ln(eps, self.dtype, "downsample_norm")(x)
+        k = 4 if self.index == 0 else 2
+        if self.downsample == "matmul":
+            conv = PatchConv(dim, k, self.dtype, name="downsample_conv")
         else:
-            x = _ln(eps, self.dtype, "downsample_norm")(x)
-            x = nn.Conv(dim, (2, 2), strides=(2, 2), padding="VALID", dtype=self.dtype,
-                        name="downsample_conv")(x)
+            conv = nn.Conv(dim, (k, k), strides=(k, k), padding="VALID", dtype=self.dtype, name="downsample_conv")
+        if self.index == 0:
+            x = _ln(eps, self.dtype, "downsample_norm")(conv(x))
+        else:
+            x = conv(_ln(eps, self.dtype, "downsample_norm")(x))
         for j in range(c.depths[self.index]):
             x = ConvNeXtBlock(dim, eps, c.layer_scale_init_value, self.dtype, self.depthwise,
                               name=f"layers_{j}")(x)
@@ -178,7 +245,9 @@ class ConvNeXt(nn.Module):
         tokens, or ``"final"``. return_all: return a dict with every stage map ``stages`` (list of
         ``[B, H_s, W_s, C_s]``) and ``last_hidden_state`` ``[B, 1 + N_4, C_4]`` (pooled token first,
         final LN applied), as transformers does. dtype: compute dtype (params stay float32).
-      depthwise: ``"conv"`` or ``"taps"`` implementation of the 7x7 depthwise convs (same params).
+      depthwise: implementation of the blocks' 7x7 depthwise convs, one of :data:`DEPTHWISE_IMPLS` (the
+        Pallas ones are inference-only: no gradients). downsample: stem / downsample convs, one of
+        :data:`DOWNSAMPLE_IMPLS`. Same params for every choice.
     ``__call__(x [B, H, W, 3] float in [0, 1]) -> tokens float32 [B, N, C]``.
     """
 
@@ -187,12 +256,15 @@ class ConvNeXt(nn.Module):
     return_all: bool = False
     dtype: Any = jnp.float32
     depthwise: str = "conv"
+    downsample: str = "conv"
 
     @nn.compact
     def __call__(self, x):
         c = self.config
         if self.depthwise not in DEPTHWISE_IMPLS:
             raise ValueError(f"depthwise must be one of {DEPTHWISE_IMPLS}, got {self.depthwise!r}")
+        if self.downsample not in DOWNSAMPLE_IMPLS:
+            raise ValueError(f"downsample must be one of {DOWNSAMPLE_IMPLS}, got {self.downsample!r}")
         if x.ndim != 4 or x.shape[-1] != c.num_channels:
             raise ValueError(f"ConvNeXt expects [B, H, W, {c.num_channels}] images, got {x.shape}")
         final = self.out_stage == "final"
@@ -206,7 +278,7 @@ class ConvNeXt(nn.Module):
         last = c.num_stages if run_all else self.out_stage
         maps = []
         for k in range(last):
-            h = ConvNeXtStage(k, c, self.dtype, self.depthwise, name=f"stages_{k}")(h)
+            h = ConvNeXtStage(k, c, self.dtype, self.depthwise, self.downsample, name=f"stages_{k}")(h)
             maps.append(h)
         norm = None
         if run_all:

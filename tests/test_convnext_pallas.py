@@ -1,0 +1,90 @@
+"""The Pallas ConvNeXt kernels (run in Pallas' interpreter on CPU) against the XLA path."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.scipy.special import erf as ref_erf
+
+from dem_jax.bench import parse_variant
+from dem_jax.policy import Policy, PolicyConfig
+from dem_jax.vision import build_vision
+from dem_jax.vision import convnext_pallas as kp
+
+
+def test_erf_and_gelu_match_reference():
+    x = jnp.linspace(-6.0, 6.0, 4001, dtype=jnp.float32)
+    assert float(jnp.max(jnp.abs(kp.erf(x) - ref_erf(x)))) < 5e-7  # 1.5e-7 + float32 rounding
+    np.testing.assert_allclose(kp.gelu_erf(x), jax.nn.gelu(x, approximate=False), atol=2e-6)
+
+
+@pytest.mark.parametrize("depthwise,downsample", [("pallas", "conv"), ("pallas_mlp", "matmul"), ("taps", "matmul")])
+def test_convnext_impls_equal_grouped_conv(depthwise, downsample):
+    """Same params, same outputs (float32) as the grouped-conv model, at two sizes and batch 3."""
+    conv = build_vision("convnext_test", 64)
+    other = build_vision("convnext_test", 64, depthwise=depthwise, downsample=downsample)
+    params = conv.init(jax.random.PRNGKey(1))
+    assert jax.tree.structure(params) == jax.tree.structure(other.init(jax.random.PRNGKey(1)))
+    rng = np.random.default_rng(5)
+    params = jax.tree.map(lambda p: np.asarray(p) + 0.3 * rng.normal(size=p.shape).astype(np.float32), params)
+    x = jnp.asarray(rng.uniform(size=(3, 64, 64, 3)), jnp.float32)
+    a = np.asarray(jax.jit(conv.module.apply)({"params": params}, x))
+    b = np.asarray(jax.jit(other.module.apply)({"params": params}, x))
+    assert np.abs(a).max() > 1.0
+    np.testing.assert_allclose(b, a, atol=2e-5 * np.abs(a).max())
+
+
+def test_fused_matmuls_pad_rows_and_reject_bad_shapes():
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(100, 32)), jnp.float32)  # 100 rows: not a whole 64-row tile
+    w = jnp.asarray(rng.normal(size=(32, 128)), jnp.float32) / 6
+    b = jnp.asarray(rng.normal(size=(128,)), jnp.float32)
+    np.testing.assert_allclose(kp.matmul_bias_gelu(x, w, b), jax.nn.gelu(x @ w + b, approximate=False),
+                               atol=1e-5)
+    w2 = jnp.asarray(rng.normal(size=(128, 32)), jnp.float32) / 12
+    g, res = jnp.asarray(rng.normal(size=(32,)), jnp.float32), jnp.asarray(rng.normal(size=(100, 32)), jnp.float32)
+    h = jnp.tanh(x @ w)
+    np.testing.assert_allclose(kp.matmul_bias_scale_residual(h, w2, b[:32], g, res), res + (h @ w2 + b[:32]) * g,
+                               atol=1e-5)
+    with pytest.raises(ValueError, match="power-of-two"):
+        kp.matmul_bias_gelu(x[:, :24], w[:24], b)
+    with pytest.raises(ValueError, match="power-of-two"):
+        kp.dwconv_ln(jnp.zeros((1, 8, 12, 16)), jnp.zeros((7, 7, 1, 16)), *(jnp.zeros(16),) * 3, 1e-6)
+    with pytest.raises(ValueError, match="residual"):
+        kp.matmul_bias_scale_residual(h, w2, b[:32], g, res[:50])
+
+
+def _pallas_policy():
+    cfg = PolicyConfig(vision_encoder="convnext_test", image_size=32, head_dims=(32, 2, 4), chunk=4, proprio_dim=5,
+                       action_dim=3, language_kind="none", vision_depthwise="pallas_mlp",
+                       vision_downsample="matmul", inference_dtype="float32")
+    return Policy.create(cfg, jax.random.key(0))
+
+
+def test_pallas_policy_trains_with_the_xla_path():
+    """The Pallas kernels have no gradients: the training vision module falls back to taps, same params."""
+    pol = _pallas_policy()
+    assert pol.vision.module.depthwise == "pallas_mlp" and pol.vision_train.module.depthwise == "taps"
+    assert pol.vision_train.module.downsample == "matmul"
+    x = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 32, 32, 3)), jnp.float32)
+    grads = jax.jit(jax.grad(lambda p: pol.vision_train.module.apply({"params": p}, x).sum()))(pol.params["vision"])
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+@pytest.mark.slow
+def test_pallas_policy_acts_like_the_conv_policy():
+    pol = _pallas_policy()
+    ref = Policy(PolicyConfig(**{**pol.config.to_dict(), "vision_depthwise": "conv", "vision_downsample": "conv"}),
+                 pol.params, pol.normalizers, pol.language)
+    rng = np.random.default_rng(1)
+    imgs, st = rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(2, 5)).astype(np.float32)
+    lang = (np.ones((1, 3, pol.lang_dim), np.float32), np.ones((1, 3), bool))
+    z0 = jax.random.normal(jax.random.key(3), (2, 4, 3))
+    np.testing.assert_allclose(pol.act(imgs, st, lang, z0=z0), ref.act(imgs, st, lang, z0=z0), atol=1e-4)
+
+
+def test_parse_variant():
+    assert parse_variant("taps") == dict(depthwise="taps", downsample="conv", packed=False, fast_head=True)
+    assert parse_variant("pallas_mlp+matmul+packed+generic") == dict(depthwise="pallas_mlp", downsample="matmul",
+                                                                     packed=True, fast_head=False)
+    with pytest.raises(ValueError, match="unknown variant token"):
+        parse_variant("taps+fast")
