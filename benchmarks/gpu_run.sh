@@ -6,12 +6,13 @@
 #   python benchmarks/device_assets.py
 # Device calls (carry [".whl/gN", ".gpu"]):   bash benchmarks/gpu_run.sh STEP N
 #   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
-#             its profile; no mujoco needed
-#   train 2   batch 8/32/128 throughput of the fastest variant, the full dem.py train step at batch 64
-#             (synthetic batch re-used) + a 60-step train.py run -> /root/ck
+#             its profile + compiled HLO; no mujoco needed
+#   train 2   batch 8/32/128 throughput (grouped-conv depthwise, packed) + a 60-step full-size train.py
+#             run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels 3  copy a wheel group only
-#   sim 4     install all wheels, then envs.bench (JAX impl; Warp impl opt-in)
-#   demos     demonstrations at 256^2 and the closed-loop evaluation of /root/ck
+#   demos 4   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
+#   eval      closed-loop evaluation of /root/ck: every task x 100 episodes, 2 x 256^2 cameras
+#   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
@@ -22,37 +23,35 @@ step=$1; group=$2
 case "$step" in
   infer)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
-    run timeout 280 python -m dem_jax.bench latency --config full --rows cached --json "$OUT/lat_cached.json" \
-      --variants taps,taps+packed,taps+matmul+packed,pallas+matmul+packed,pallas_mlp+matmul+packed
+    run timeout 300 python -m dem_jax.bench latency --config full --rows cached --json "$OUT/lat_cached.json" \
+      --variants taps+packed,taps+packedsmall,pallas+packedsmall
     best=$(python - "$OUT/lat_cached.json" <<'PY'
 import json, sys
-rows = [r for r in json.load(open(sys.argv[1]))["rows"] if r.get("median_ms") == r.get("median_ms") and "error" not in r]
-print(min(rows, key=lambda r: r["median_ms"])["variant"] if rows else "taps")
+rows = [r for r in json.load(open(sys.argv[1]))["rows"] if "error" not in r]
+print(min(rows, key=lambda r: r["median_ms"])["variant"] if rows else "taps+packed")
 PY
 )
     echo "$best" > /root/work/best.txt; say "fastest cached variant: $best"
-    run timeout 170 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
-      --variants "taps,$best"
+    run timeout 110 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
+      --variants "$best"
     run timeout 110 python -m dem_jax.profiling --config full --variant "$best" --calls 30 --out /root/work/prof
-    cp /root/work/prof/profile_summary.json "$OUT/prof_best.json" ;;
+    cp /root/work/prof/profile_summary.json "$OUT/prof_best.json"; gzip -c /root/work/prof/hlo.txt > "$OUT/hlo_best.txt.gz" ;;
   train)
     python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site /root/whl/ml_collections*.whl
-    best=$(cat /root/work/best.txt 2>/dev/null || echo taps)
-    run timeout 130 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 10 \
-      --iters 50 --variants "$best" --json "$OUT/lat_batch.json"
-    run timeout 170 python -m dem_jax.training.bench --config dem.py:synthetic --config.model.language_checkpoint=random --steps 10 --json "$OUT/train_bench.json"
-    run timeout 280 python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=60 --config.checkpoint.every=60 --config.checkpoint.async_save=False --config.log.every=10
+    run timeout 220 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 10 \
+      --iters 50 --variants conv+packed --json "$OUT/lat_batch.json"
+    run timeout 330 python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=60 --config.checkpoint.every=60 --config.checkpoint.async_save=False --config.log.every=10
     cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
   wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
-  sim)
-    (cd /root/whl && for f in *.part00; do w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
-    run timeout 200 python -m envs.bench --worlds 1024 --resolution 256 --steps 16
-    run timeout 150 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only
-    run timeout 150 python -m envs.bench --worlds 1024 --resolution 256 --steps 48 --impl warp ;;
   demos)
-    run timeout 240 python -m envs.collect --tasks TurnOnMicrowave --episodes 256 --resolution 256 --num-worlds 256 --out /root/data
-    run timeout 330 python evaluate.py --checkpoint /root/ck --tasks TurnOnMicrowave --episodes 100 --num-envs 100 --resolution 256 --videos 0 --out /root/ev
-    cp /root/ev/results.json "$OUT/eval_results.json" ;;
-  *) echo "usage: bash benchmarks/gpu_run.sh infer|train|wheels|sim|demos [wheel group]"; exit 2 ;;
+    (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
+    run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --out /root/data ;;
+  eval)
+    run timeout 580 python evaluate.py --checkpoint /root/ck --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --out /root/ev
+    cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null ;;
+  sim)
+    run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16
+    run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only ;;
+  *) echo "usage: bash benchmarks/gpu_run.sh infer|train|wheels|demos|eval|sim [wheel group]"; exit 2 ;;
 esac

@@ -98,7 +98,7 @@ def time_calls(fn, warmup: int, iters: int) -> tuple[list[float], float | None]:
 
 
 def parse_variant(spec: str) -> dict:
-    """``"taps"`` / ``"pallas_mlp+matmul+packed"`` / ``"taps+generic"`` -> bench_policy keyword arguments.
+    """``"taps"`` / ``"pallas+matmul+packed"`` / ``"taps+generic"`` -> bench_policy keyword arguments.
 
     ``+``-joined tokens: a depthwise impl (``vision.convnext.DEPTHWISE_IMPLS``; default taps), ``matmul``
     (stem / downsample as matmuls), ``packed`` (packed weights), ``packedsmall`` (only weights of <=
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
                      help="ConvNeXt stem / downsample convs (same weights)")
     lat.add_argument("--variants", default=None,
                      help="comma list of variants timed one after another in this process, e.g. "
-                          "'taps,taps+packed,pallas_mlp+matmul+packed' (tokens: a depthwise impl, matmul, packed, "
+                          "'taps,taps+packed,pallas+packedsmall' (tokens: a depthwise impl, matmul, packed, "
                           "generic); overrides --depthwise/--downsample/--no-packed/--no-fast-head")
     lat.add_argument("--no-fast-head", action="store_true", help="generic head path (PolicyConfig.fast_head=False)")
     lat.add_argument("--no-packed", action="store_true",

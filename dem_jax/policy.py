@@ -75,7 +75,7 @@ class PolicyConfig:
     nfe: int = 1
     head_dims: tuple | None = None  # (d, depth, heads) overriding head_size (small test heads)
     vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise impl: "taps" (fused, faster on GPU) | "conv" |
-    #   inference-only Pallas kernels "pallas" (dwconv + LN) | "pallas_mlp" (+ both matmuls with fused epilogues)
+    #   "pallas" (an inference-only Pallas kernel; training uses taps)
     vision_downsample: str = "conv"  # ConvNeXt stem / downsample convs: "conv" (cuDNN on GPU) | "matmul"
     fast_head: bool = True  # inference: AdaLN modulations precomputed at load, one K|V matmul for all blocks
     packed_weights: bool = True  # inference: vision/head weights passed as one buffer per dtype (fewer jit args;

@@ -187,7 +187,7 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", type=int, default=6, help="name-stack parts kept per row")
     ap.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     ap.add_argument("--variant", default="taps",
-                    help="the bench variant, e.g. taps, taps+packed, pallas_mlp+matmul+packed "
+                    help="the bench variant, e.g. taps, taps+packed, pallas+packedsmall "
                          "(see dem_jax.bench.parse_variant)")
     ap.add_argument("--out", required=True, help="trace + summary directory")
     a = ap.parse_args(argv)

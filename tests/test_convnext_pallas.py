@@ -1,9 +1,8 @@
-"""The Pallas ConvNeXt kernels (run in Pallas' interpreter on CPU) against the XLA path."""
+"""The Pallas ConvNeXt depthwise kernel (run in Pallas' interpreter on CPU) against the XLA path."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.scipy.special import erf as ref_erf
 
 from dem_jax.bench import parse_variant
 from dem_jax.policy import Policy, PolicyConfig
@@ -11,13 +10,7 @@ from dem_jax.vision import build_vision
 from dem_jax.vision import convnext_pallas as kp
 
 
-def test_erf_and_gelu_match_reference():
-    x = jnp.linspace(-6.0, 6.0, 4001, dtype=jnp.float32)
-    assert float(jnp.max(jnp.abs(kp.erf(x) - ref_erf(x)))) < 5e-7  # 1.5e-7 + float32 rounding
-    np.testing.assert_allclose(kp.gelu_erf(x), jax.nn.gelu(x, approximate=False), atol=2e-6)
-
-
-@pytest.mark.parametrize("depthwise,downsample", [("pallas", "conv"), ("pallas_mlp", "matmul"), ("taps", "matmul")])
+@pytest.mark.parametrize("depthwise,downsample", [("pallas", "matmul"), ("taps", "matmul")])
 def test_convnext_impls_equal_grouped_conv(depthwise, downsample):
     """Same params, same outputs (float32) as the grouped-conv model, at two sizes and batch 3."""
     conv = build_vision("convnext_test", 64)
@@ -33,29 +26,24 @@ def test_convnext_impls_equal_grouped_conv(depthwise, downsample):
     np.testing.assert_allclose(b, a, atol=2e-5 * np.abs(a).max())
 
 
-def test_fused_matmuls_pad_rows_and_reject_bad_shapes():
+def test_dwconv_kernel_tiles_and_rejects_bad_shapes():
+    assert kp.channel_tile(64, 128) == 32 and kp.channel_tile(16, 512) == 128 and kp.channel_tile(256, 16) == 16
     rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.normal(size=(100, 32)), jnp.float32)  # 100 rows: not a whole 64-row tile
-    w = jnp.asarray(rng.normal(size=(32, 128)), jnp.float32) / 6
-    b = jnp.asarray(rng.normal(size=(128,)), jnp.float32)
-    np.testing.assert_allclose(kp.matmul_bias_gelu(x, w, b), jax.nn.gelu(x @ w + b, approximate=False),
-                               atol=1e-5)
-    w2 = jnp.asarray(rng.normal(size=(128, 32)), jnp.float32) / 12
-    g, res = jnp.asarray(rng.normal(size=(32,)), jnp.float32), jnp.asarray(rng.normal(size=(100, 32)), jnp.float32)
-    h = jnp.tanh(x @ w)
-    np.testing.assert_allclose(kp.matmul_bias_scale_residual(h, w2, b[:32], g, res), res + (h @ w2 + b[:32]) * g,
-                               atol=1e-5)
+    x = jnp.asarray(rng.normal(size=(2, 5, 16, 256)), jnp.float32)  # odd height, 2 channel tiles
+    k = jnp.asarray(rng.normal(size=(7, 7, 1, 256)), jnp.float32)
+    b = jnp.asarray(rng.normal(size=(256,)), jnp.float32)
+    ref = jax.lax.conv_general_dilated(x, k, (1, 1), ((3, 3), (3, 3)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                       feature_group_count=256) + b
+    np.testing.assert_allclose(kp.dwconv(x, k, b), ref, atol=1e-4)
     with pytest.raises(ValueError, match="power-of-two"):
-        kp.matmul_bias_gelu(x[:, :24], w[:24], b)
-    with pytest.raises(ValueError, match="power-of-two"):
-        kp.dwconv_ln(jnp.zeros((1, 8, 12, 16)), jnp.zeros((7, 7, 1, 16)), *(jnp.zeros(16),) * 3, 1e-6)
-    with pytest.raises(ValueError, match="residual"):
-        kp.matmul_bias_scale_residual(h, w2, b[:32], g, res[:50])
+        kp.dwconv(jnp.zeros((1, 8, 12, 16)), jnp.zeros((7, 7, 1, 16)), jnp.zeros(16))
+    with pytest.raises(ValueError, match="kernel"):
+        kp.dwconv(jnp.zeros((1, 8, 16, 16)), jnp.zeros((3, 3, 1, 16)), jnp.zeros(16))
 
 
 def _pallas_policy():
     cfg = PolicyConfig(vision_encoder="convnext_test", image_size=32, head_dims=(32, 2, 4), chunk=4, proprio_dim=5,
-                       action_dim=3, language_kind="none", vision_depthwise="pallas_mlp",
+                       action_dim=3, language_kind="none", vision_depthwise="pallas",
                        vision_downsample="matmul", inference_dtype="float32")
     return Policy.create(cfg, jax.random.key(0))
 
@@ -63,7 +51,7 @@ def _pallas_policy():
 def test_pallas_policy_trains_with_the_xla_path():
     """The Pallas kernels have no gradients: the training vision module falls back to taps, same params."""
     pol = _pallas_policy()
-    assert pol.vision.module.depthwise == "pallas_mlp" and pol.vision_train.module.depthwise == "taps"
+    assert pol.vision.module.depthwise == "pallas" and pol.vision_train.module.depthwise == "taps"
     assert pol.vision_train.module.downsample == "matmul"
     x = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 32, 32, 3)), jnp.float32)
     grads = jax.jit(jax.grad(lambda p: pol.vision_train.module.apply({"params": p}, x).sum()))(pol.params["vision"])
@@ -84,7 +72,8 @@ def test_pallas_policy_acts_like_the_conv_policy():
 
 def test_parse_variant():
     assert parse_variant("taps") == dict(depthwise="taps", downsample="conv", packed=False, fast_head=True)
-    assert parse_variant("pallas_mlp+matmul+packed+generic") == dict(depthwise="pallas_mlp", downsample="matmul",
-                                                                     packed=True, fast_head=False)
+    assert parse_variant("pallas+matmul+packed+generic") == dict(depthwise="pallas", downsample="matmul",
+                                                                 packed=True, fast_head=False)
+    assert parse_variant("taps+packedsmall")["packed"] == 32768
     with pytest.raises(ValueError, match="unknown variant token"):
         parse_variant("taps+fast")

@@ -102,7 +102,7 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
       out_stage: ConvNeXt stage returned as tokens (1-based; default 3) or ``"final"``.
       config: explicit architecture (overrides the named size); ``overrides``: config fields.
       depthwise: ConvNeXt 7x7 depthwise-conv implementation (``convnext.DEPTHWISE_IMPLS``; same params;
-        ``"pallas"`` / ``"pallas_mlp"`` are inference-only). downsample: ConvNeXt stem / downsample convs,
+        ``"pallas"`` is inference-only). downsample: ConvNeXt stem / downsample convs,
         ``"conv"`` or ``"matmul"`` (same params).
     """
     if name not in NAMES:

@@ -87,28 +87,13 @@ def _ln(eps, dtype, name):
     return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=dtype, name=name)
 
 
-#: "conv": grouped lax.conv; "taps": 49 fused shifted multiply-adds; "pallas": one Pallas kernel for the
-#: depthwise conv + LayerNorm; "pallas_mlp": that kernel plus the two pointwise matmuls with GELU / layer
-#: scale + residual in their epilogues (:mod:`dem_jax.vision.convnext_pallas`). Same params for all.
-DEPTHWISE_IMPLS = ("conv", "taps", "pallas", "pallas_mlp")
+#: "conv": grouped lax.conv; "taps": 49 fused shifted multiply-adds; "pallas": a Pallas (Triton) kernel,
+#: one program per (image, row, channel tile) (:mod:`dem_jax.vision.convnext_pallas`; inference only).
+#: Same params for all.
+DEPTHWISE_IMPLS = ("conv", "taps", "pallas")
 #: "conv": the stem / downsample convs as lax.conv (cuDNN on GPU); "matmul": the same non-overlapping
 #: patches as one reshape + matmul (no library call splitting the program's CUDA graphs). Same params.
 DOWNSAMPLE_IMPLS = ("conv", "matmul")
-
-
-class _Params(nn.Module):
-    """Declares params ``specs = ((name, shape, init), ...)`` under this module's name; returns them."""
-
-    specs: tuple
-
-    @nn.compact
-    def __call__(self):
-        return {name: self.param(name, init, shape) for name, shape, init in self.specs}
-
-
-def _dense_params(din, dout, name):
-    return _Params((("kernel", (din, dout), nn.initializers.lecun_normal()),
-                    ("bias", (dout,), nn.initializers.zeros)), name=name)()
 
 
 class PatchConv(nn.Module):
@@ -131,7 +116,8 @@ class PatchConv(nn.Module):
 
 
 class DepthwiseConv7(nn.Module):
-    """7x7 depthwise conv (padding 3, bias), NHWC, as 49 shifted multiply-adds.
+    """7x7 depthwise conv (padding 3, bias), NHWC, as 49 shifted multiply-adds (``impl="taps"``) or the
+    Pallas kernel (``impl="pallas"``, :func:`dem_jax.vision.convnext_pallas.dwconv`; no gradients).
 
     Same parameters as ``nn.Conv(C, (7, 7), feature_group_count=C)`` (``kernel [7, 7, 1, C]``,
     ``bias [C]``), so checkpoints are shared; XLA fuses the taps into one elementwise kernel, which on
@@ -141,12 +127,16 @@ class DepthwiseConv7(nn.Module):
 
     dim: int
     dtype: Any = jnp.float32
+    impl: str = "taps"
 
     @nn.compact
     def __call__(self, x):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (7, 7, 1, self.dim))
         bias = self.param("bias", nn.initializers.zeros, (self.dim,))
         x = x.astype(self.dtype)
+        if self.impl == "pallas":
+            from dem_jax.vision.convnext_pallas import dwconv
+            return dwconv(x, kernel.astype(self.dtype), bias.astype(self.dtype))
         k = kernel.astype(self.dtype)
         h, w = x.shape[1], x.shape[2]
         xp = jnp.pad(x, ((0, 0), (3, 3), (3, 3), (0, 0)))
@@ -160,7 +150,8 @@ class DepthwiseConv7(nn.Module):
 class ConvNeXtBlock(nn.Module):
     """dwconv7x7 -> LN -> Linear(C,4C) -> GELU(erf) -> Linear(4C,C) -> x gamma -> + residual. NHWC.
 
-    ``depthwise``: ``"conv"`` (grouped ``lax.conv``) or ``"taps"`` (:class:`DepthwiseConv7`); same params.
+    ``depthwise``: ``"conv"`` (grouped ``lax.conv``), ``"taps"`` or ``"pallas"`` (:class:`DepthwiseConv7`);
+    same params.
     """
 
     dim: int
@@ -171,10 +162,8 @@ class ConvNeXtBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        if self.depthwise in ("pallas", "pallas_mlp"):
-            return self._pallas(x)
-        if self.depthwise == "taps":
-            h = DepthwiseConv7(self.dim, self.dtype, name="depthwise_conv")(x)
+        if self.depthwise in ("taps", "pallas"):
+            h = DepthwiseConv7(self.dim, self.dtype, self.depthwise, name="depthwise_conv")(x)
         else:
             h = nn.Conv(self.dim, (7, 7), padding=((3, 3), (3, 3)), feature_group_count=self.dim,
                         dtype=self.dtype, name="depthwise_conv")(x)
@@ -184,30 +173,6 @@ class ConvNeXtBlock(nn.Module):
         h = nn.Dense(self.dim, dtype=self.dtype, name="pointwise_conv2")(h)
         gamma = self.param("gamma", nn.initializers.constant(self.gamma_init), (self.dim,))
         return x + h * gamma.astype(h.dtype)
-
-    def _pallas(self, x):
-        from dem_jax.vision import convnext_pallas as kp
-        c, dt = self.dim, self.dtype
-        dw = _Params((("kernel", (7, 7, 1, c), nn.initializers.lecun_normal()),
-                      ("bias", (c,), nn.initializers.zeros)), name="depthwise_conv")()
-        ln = _Params((("scale", (c,), nn.initializers.ones), ("bias", (c,), nn.initializers.zeros)),
-                     name="layer_norm")()
-        fc1, fc2 = _dense_params(c, 4 * c, "pointwise_conv1"), _dense_params(4 * c, c, "pointwise_conv2")
-        gamma = self.param("gamma", nn.initializers.constant(self.gamma_init), (c,))
-        x = x.astype(dt)
-        cast = lambda t: t.astype(dt)  # noqa: E731
-        h = kp.dwconv_ln(x, cast(dw["kernel"]), cast(dw["bias"]), cast(ln["scale"]), cast(ln["bias"]), self.eps)
-        shape = h.shape
-        h = h.reshape(-1, c)
-        if self.depthwise == "pallas":  # XLA matmuls
-            h = nn.gelu(h @ cast(fc1["kernel"]) + cast(fc1["bias"]), approximate=False)
-            h = h @ cast(fc2["kernel"]) + cast(fc2["bias"])
-            return x + (h * cast(gamma)).reshape(shape)
-        h = kp.matmul_bias_gelu(h, cast(fc1["kernel"]), cast(fc1["bias"]))
-        out = kp.matmul_bias_scale_residual(h, cast(fc2["kernel"]), cast(fc2["bias"]), cast(gamma),
-                                            x.reshape(-1, c))
-        return out.reshape(shape)
-
 
 class ConvNeXtStage(nn.Module):
     """Downsampling (stem: conv4x4/4 + LN; later: LN + conv2x2/2) then ``depth`` blocks. NHWC."""
