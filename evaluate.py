@@ -27,6 +27,9 @@ def parse_args(argv=None):
     src.add_argument("--policy", choices=("expert", "random", "zero"), help="a reference policy instead")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--tasks", default="all", help="'all' (implemented tasks) or comma-separated names")
+    p.add_argument("--compile-workers", type=int, default=1,
+                   help="XLA compiles run at once (> 1: every task's program is lowered first and compiled in "
+                        "threads while earlier tasks roll out; same results)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--num-envs", type=int, default=256, help="parallel worlds per batch")
     p.add_argument("--resolution", type=int, default=256, help="camera resolution S (S x S px)")
@@ -59,7 +62,8 @@ def main(argv=None) -> int:
                           resolution=args.resolution, replan=args.replan, max_steps=args.max_steps,
                           seed=args.seed, seed_offset=EVAL_SEED_OFFSET if args.seed_offset is None
                           else args.seed_offset, video_dir=out / "videos" if args.videos else None,
-                          video_episodes=args.videos, time_policy=not args.no_time_policy)
+                          video_episodes=args.videos, time_policy=not args.no_time_policy,
+                          compile_workers=args.compile_workers)
     except ValueError as e:
         sys.exit(f"evaluate.py: {e}")
     paths = write_reports(result, out, envs.CATEGORIES)

@@ -48,7 +48,7 @@ PY
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
     run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --out /root/data ;;
   eval)
-    run timeout 580 python evaluate.py --checkpoint /root/ck --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --out /root/ev
+    run timeout 580 python evaluate.py --checkpoint /root/ck --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compile-workers 8 --out /root/ev
     cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null ;;
   sim)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16

@@ -41,3 +41,20 @@ def test_expert_matches_the_suite_on_the_same_seeds_and_random_fails():
                    time_policy=False, log=None)
     assert rnd["tasks"][TASK]["success_rate"] <= 1 / n
     assert np.mean(rnd["tasks"][TASK]["episode_length"]) > 0.9 * steps
+
+
+@pytest.mark.slow
+def test_compiles_in_threads_give_the_same_results():
+    """compile_workers > 1: every task lowered first, XLA compiles in threads; same episodes and outcomes."""
+    kw = dict(tasks=[TASK, "TurnOnMicrowave"], episodes=3, num_envs=3, resolution=32, max_steps=30,
+              time_policy=False, log=None)
+    serial = evaluate("expert", **kw)
+    threaded = evaluate("expert", compile_workers=2, **kw)
+    for task in kw["tasks"]:
+        a, b = serial["tasks"][task], threaded["tasks"][task]
+        for key in ("episode_seeds", "episode_success", "episode_length", "instructions"):
+            assert a[key] == b[key], (task, key)
+        assert b["compile_s"] > 0
+    assert any(serial["tasks"]["TurnOnMicrowave"]["episode_success"])  # the short task succeeds within 30 steps
+    with pytest.raises(ValueError, match="compile_workers"):
+        evaluate("zero", tasks=[TASK], compile_workers=0)

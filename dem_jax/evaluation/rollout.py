@@ -84,6 +84,7 @@ class Rollout:
         self.clock = _Clock()
         self._jit = jax.jit(self._run)
         self._compiled = None
+        self._lowered = None
         self.compile_s = 0.0
 
     # ------------------------------------------------------------------ traced pieces
@@ -159,11 +160,20 @@ class Rollout:
         return out
 
     # ------------------------------------------------------------------ host API
+    def lower(self, params, state0, lang, rng) -> None:
+        """Trace and lower for these argument shapes (Python work; call it on the main thread). A later
+        :meth:`compile` then only runs the XLA compiler, which may happen on another thread."""
+        if self._compiled is None and self._lowered is None:
+            self._lowered = self._jit.lower(params, state0, lang, rng)
+
     def compile(self, params, state0, lang, rng) -> float:
-        """AOT-compile for these argument shapes (once); returns the compile time (s)."""
+        """AOT-compile for these argument shapes (once); returns the compile time (s) (the XLA
+        compile only, when :meth:`lower` ran first)."""
         if self._compiled is None:
             t0 = time.perf_counter()
-            self._compiled = self._jit.lower(params, state0, lang, rng).compile()
+            lowered = self._lowered if self._lowered is not None else self._jit.lower(params, state0, lang, rng)
+            self._compiled = lowered.compile()
+            self._lowered = None
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 

@@ -91,7 +91,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
              max_steps: int | None = None, seed: int = 0, seed_offset: int = EVAL_SEED_OFFSET,
              params: Any = None, video_dir: str | Path | None = None, video_episodes: int = 0,
              time_policy: bool = True, cache: EvalCache | None = None,
-             log: Callable[[str], None] | None = print) -> dict:
+             log: Callable[[str], None] | None = print, compile_workers: int = 1) -> dict:
     """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
 
     Args:
@@ -102,6 +102,9 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       seed / seed_offset: PRNG seed of resets (batch b: ``PRNGKey(seed + 2b)``), policy noise
         (``PRNGKey(seed + 2b + 1)``) and instructions / the layout seed range (default: evaluation).
       video_dir, video_episodes: write MP4s of the first ``video_episodes`` episodes of every task.
+      compile_workers: > 1 lowers every task's rollout first, then runs up to this many XLA compiles at
+        once in threads while earlier tasks roll out (each task's program is compiled separately: one
+        MJX model per task); the results are the same as with 1.
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
     stderr, mean_length, policy_ms_median/mean, compile_s, wall_s, steps_per_s, per-episode seeds,
     instructions, success, length), ``categories``, ``average``, ``totals``, ``videos``.
@@ -113,6 +116,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         raise ValueError(f"episodes={episodes} and num_envs={num_envs} must be >= 1")
     if video_episodes and video_dir is None:
         raise ValueError("video_episodes > 0 needs video_dir")
+    if compile_workers < 1:
+        raise ValueError(f"compile_workers={compile_workers} must be >= 1")
     names = resolve_tasks(tasks)
     cache = cache if cache is not None else EvalCache()
     n = min(num_envs, episodes)
@@ -122,52 +127,71 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     render = needs_images or k_video > 0
     label = policy.name if isinstance(policy, PolicyFn) else policy
     per_task, videos, t_all = {}, [], time.perf_counter()
-    for task in names:
+
+    def setup(task):
         env_key = (task, n, resolution, seed_offset, render)
         env = cache.env(*env_key)
         pol = cache.policy(policy, env_key, env)
-        p = pol.params if params is None else params
         ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video,
                            time_policy=time_policy)
-        succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
-        for b in range(batches):
-            # Batch b: reset key PRNGKey(seed + 2b), rollout key PRNGKey(seed + 2b + 1). Batch 0 thus has the
-            # layouts and expert noise of `python -m envs.expert_eval --seed <seed>` (same world count,
-            # --seed-offset 0).
-            k_reset = jax.random.PRNGKey(seed + 2 * b)
-            k_roll = jax.random.PRNGKey(seed + 2 * b + 1)
-            state0 = env.reset(k_reset)
-            instr = eval_instructions(task, env.instruction(state0), seed, b)
-            lang = pol.encode(instr) if pol.encode is not None else {}
-            if b == 0:
-                compile_s = ro.compile(p, state0, lang, k_roll)
-            out = ro(p, state0, lang, k_roll)
-            keep = min(n, episodes - b * n)
-            succ += out["success"][:keep].tolist()
-            length += out["length"][:keep].tolist()
-            seeds += out["seed"][:keep].tolist()
-            texts += instr[:keep]
-            lat += out["policy_ms"].tolist()
-            wall += out["wall_s"]
-            steps += out["world_steps"]
-            if b == 0 and k_video:
-                from dem_jax.evaluation.video import write_episode_video
-                for i in range(k_video):
-                    frames = out["frames"][: int(out["length"][i]) + 1, i]
-                    path = Path(video_dir) / f"{task}_ep{i:03d}.mp4"
-                    write_episode_video(path, frames, instr[i], fps=1.0 / env.control_dt)
-                    videos.append(str(path))
-        entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), succ, length)
-        entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
-                     policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
-                     compile_s=compile_s, wall_s=wall, world_steps=steps,
-                     steps_per_s=steps / wall if wall > 0 else None, num_worlds=n, batches=batches,
-                     episode_seeds=seeds, instructions=texts, episode_success=succ, episode_length=length)
-        per_task[task] = entry
-        if log:
-            log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
-                f"({100 * entry['success_rate']:.1f}%), mean length {entry['mean_length']:.1f}, "
-                f"compile {compile_s:.1f}s, run {wall:.1f}s, {entry['steps_per_s'] or 0:.1f} world-steps/s")
+        return env, pol, (pol.params if params is None else params), ro
+
+    def batch_inputs(env, pol, task, b):
+        # Batch b: reset key PRNGKey(seed + 2b), rollout key PRNGKey(seed + 2b + 1). Batch 0 thus has the
+        # layouts and expert noise of `python -m envs.expert_eval --seed <seed>` (same world count,
+        # --seed-offset 0).
+        state0 = env.reset(jax.random.PRNGKey(seed + 2 * b))
+        instr = eval_instructions(task, env.instruction(state0), seed, b)
+        return state0, instr, (pol.encode(instr) if pol.encode is not None else {}), jax.random.PRNGKey(seed + 2 * b + 1)
+
+    pending = {}  # task -> future of its compile (compile_workers > 1)
+    pool = None
+    try:
+        if compile_workers > 1 and len(names) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+            pool = ThreadPoolExecutor(max_workers=compile_workers, thread_name_prefix="eval-compile")
+            for task in names:  # trace + lower here (Python), XLA compiles in the pool
+                env, pol, p, ro = setup(task)
+                state0, _, lang, k_roll = batch_inputs(env, pol, task, 0)
+                ro.lower(p, state0, lang, k_roll)
+                pending[task] = pool.submit(ro.compile, p, state0, lang, k_roll)
+        for task in names:
+            env, pol, p, ro = setup(task)
+            succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
+            for b in range(batches):
+                state0, instr, lang, k_roll = batch_inputs(env, pol, task, b)
+                if b == 0:
+                    compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
+                out = ro(p, state0, lang, k_roll)
+                keep = min(n, episodes - b * n)
+                succ += out["success"][:keep].tolist()
+                length += out["length"][:keep].tolist()
+                seeds += out["seed"][:keep].tolist()
+                texts += instr[:keep]
+                lat += out["policy_ms"].tolist()
+                wall += out["wall_s"]
+                steps += out["world_steps"]
+                if b == 0 and k_video:
+                    from dem_jax.evaluation.video import write_episode_video
+                    for i in range(k_video):
+                        frames = out["frames"][: int(out["length"][i]) + 1, i]
+                        path = Path(video_dir) / f"{task}_ep{i:03d}.mp4"
+                        write_episode_video(path, frames, instr[i], fps=1.0 / env.control_dt)
+                        videos.append(str(path))
+            entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), succ, length)
+            entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
+                         policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
+                         compile_s=compile_s, wall_s=wall, world_steps=steps,
+                         steps_per_s=steps / wall if wall > 0 else None, num_worlds=n, batches=batches,
+                         episode_seeds=seeds, instructions=texts, episode_success=succ, episode_length=length)
+            per_task[task] = entry
+            if log:
+                log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
+                    f"({100 * entry['success_rate']:.1f}%), mean length {entry['mean_length']:.1f}, "
+                    f"compile {compile_s:.1f}s, run {wall:.1f}s, {entry['steps_per_s'] or 0:.1f} world-steps/s")
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     summary = report.summarize(per_task, envs.CATEGORIES)
     wall = sum(e["wall_s"] for e in per_task.values())
     steps = sum(e["world_steps"] for e in per_task.values())
