@@ -243,8 +243,10 @@ def main(argv=None) -> int:
         variants = [("", dict(depthwise=args.depthwise, downsample=args.downsample, packed=not args.no_packed,
                               fast_head=not args.no_fast_head))]
     done: list[dict] = []
+    current: list[dict] = []  # rows of the variant being timed (kept if it fails later)
 
     def save(rows):
+        current[:] = rows
         if rows:
             r = rows[-1]
             print(f"[bench] {r['variant'] or 'default'} {r['system']} batch {r['batch']}: {r['median_ms']:.3f} ms "
@@ -256,6 +258,7 @@ def main(argv=None) -> int:
                        "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": done + rows}, fh, indent=2)
     base = bench_policy(config, False, args.dtype, vocab=args.vocab)  # one set of weights for every variant
     for label, kw in variants:
+        current.clear()
         try:
             done += latency(config, batches, args.warmup, args.iters, args.dtype, vocab=args.vocab, modes=modes,
                             on_row=save, base=base, variant=label, **kw)
@@ -264,7 +267,7 @@ def main(argv=None) -> int:
                 raise
             msg = f"{type(e).__name__}: {str(e)[:2000]}"
             print(f"[bench] variant {label} failed: {msg}", file=sys.stderr, flush=True)
-            done.append({"system": "error", "variant": label, "error": msg})
+            done += current + [{"system": "error", "variant": label, "error": msg}]
             save([])
     print(markdown(done, device))
     print(f"wrote {args.json}", file=sys.stderr)
