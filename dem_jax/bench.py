@@ -196,8 +196,8 @@ def markdown(rows: list[dict], device: str) -> str:
             continue
         pw = "n/a" if r["power_w"] is None else f"{r['power_w']:.0f}"
         j = "n/a" if r["j_per_call"] is None else f"{r['j_per_call']:.2f}"
-        lines.append(f"| {r['system']} | {r.get('variant') or 'default'} | {r['batch']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | "
-                     f"{r['calls_per_s']:.1f} | {r['samples_per_s']:.1f} | {pw} | {j} |")
+        lines.append(f"| {r['system']} | {r.get('variant') or 'default'} | {r['batch']} | {r['median_ms']:.2f} | "
+                     f"{r['p90_ms']:.2f} | {r['calls_per_s']:.1f} | {r['samples_per_s']:.1f} | {pw} | {j} |")
     return "\n".join(lines)
 
 
@@ -219,7 +219,7 @@ def main(argv=None) -> int:
     lat.add_argument("--variants", default=None,
                      help="comma list of variants timed one after another in this process, e.g. "
                           "'taps,taps+packed,pallas+packedsmall' (tokens: a depthwise impl, matmul, packed, "
-                          "generic); overrides --depthwise/--downsample/--no-packed/--no-fast-head")
+                          "packedsmall, generic); overrides --depthwise/--downsample/--no-packed/--no-fast-head")
     lat.add_argument("--no-fast-head", action="store_true", help="generic head path (PolicyConfig.fast_head=False)")
     lat.add_argument("--no-packed", action="store_true",
                      help="one jit argument per weight array (PolicyConfig.packed_weights=False)")

@@ -41,14 +41,15 @@ def pack(tree: Any, max_elems: int | None = None) -> tuple[dict[str, Any], tuple
     spec = []
     separate = []
     for x in leaves:
-        if max_elems is not None and int(np.prod(x.shape, dtype=np.int64)) > max_elems:
-            spec.append((SEPARATE, len(separate), tuple(int(d) for d in x.shape)))
+        n, shape = int(np.prod(x.shape, dtype=np.int64)), tuple(int(d) for d in x.shape)
+        if max_elems is not None and n > max_elems:
+            spec.append((SEPARATE, len(separate), shape))
             separate.append(jnp.asarray(x))
             continue
         name = jnp.dtype(x.dtype).name
         off = sizes.get(name, 0)
-        spec.append((name, off, tuple(int(d) for d in x.shape)))
-        sizes[name] = off + _padded(int(np.prod(x.shape, dtype=np.int64)))
+        spec.append((name, off, shape))
+        sizes[name] = off + _padded(n)
     bufs = {}
     for name, total in sizes.items():
         parts = []

@@ -139,7 +139,7 @@ class Policy:
         dw = {"depthwise": c.vision_depthwise, "downsample": c.vision_downsample} if convnext else {}
         self.vision = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.inference_dtype), out_stage=stage,
                                    **dw)
-        if convnext and c.vision_depthwise.startswith("pallas"):  # the Pallas kernels have no gradients
+        if convnext and c.vision_depthwise == "pallas":  # the Pallas kernel has no gradients
             dw["depthwise"] = "taps"
         self.vision_train = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.train_vision_dtype),
                                          out_stage=stage, **dw)

@@ -144,7 +144,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         instr = eval_instructions(task, env.instruction(state0), seed, b)
         return state0, instr, (pol.encode(instr) if pol.encode is not None else {}), jax.random.PRNGKey(seed + 2 * b + 1)
 
-    pending = {}  # task -> future of its compile (compile_workers > 1)
+    pending, first = {}, {}  # task -> future of its compile / its batch-0 inputs (compile_workers > 1)
     pool = None
     try:
         if compile_workers > 1 and len(names) > 1:
@@ -152,14 +152,16 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
             pool = ThreadPoolExecutor(max_workers=compile_workers, thread_name_prefix="eval-compile")
             for task in names:  # trace + lower here (Python), XLA compiles in the pool
                 env, pol, p, ro = setup(task)
-                state0, _, lang, k_roll = batch_inputs(env, pol, task, 0)
+                first[task] = batch_inputs(env, pol, task, 0)
+                state0, _, lang, k_roll = first[task]
                 ro.lower(p, state0, lang, k_roll)
                 pending[task] = pool.submit(ro.compile, p, state0, lang, k_roll)
         for task in names:
             env, pol, p, ro = setup(task)
             succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
             for b in range(batches):
-                state0, instr, lang, k_roll = batch_inputs(env, pol, task, b)
+                state0, instr, lang, k_roll = first.pop(task) if b == 0 and task in first else \
+                    batch_inputs(env, pol, task, b)
                 if b == 0:
                     compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
                 out = ro(p, state0, lang, k_roll)

@@ -174,6 +174,7 @@ class ConvNeXtBlock(nn.Module):
         gamma = self.param("gamma", nn.initializers.constant(self.gamma_init), (self.dim,))
         return x + h * gamma.astype(h.dtype)
 
+
 class ConvNeXtStage(nn.Module):
     """Downsampling (stem: conv4x4/4 + LN; later: LN + conv2x2/2) then ``depth`` blocks. NHWC."""
 
