@@ -7,7 +7,7 @@
 # Device calls (carry [".whl/gN", ".gpu"]):   bash benchmarks/gpu_run.sh STEP N
 #   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
 #             its profile + compiled HLO; no mujoco needed
-#   train 2   batch 8/32/128 throughput (grouped-conv depthwise, packed) + a 60-step full-size train.py
+#   train 2   batch 8/32/128 throughput (grouped-conv depthwise, packed) + a 2-step full-size train.py
 #             run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels 3  copy a wheel group only
 #   demos 4   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
@@ -38,15 +38,15 @@ PY
     cp /root/work/prof/profile_summary.json "$OUT/prof_best.json"; gzip -c /root/work/prof/hlo.txt > "$OUT/hlo_best.txt.gz" ;;
   train)
     python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site /root/whl/ml_collections*.whl
-    run timeout 220 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 10 \
+    run timeout 240 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 10 \
       --iters 50 --variants conv+packed --json "$OUT/lat_batch.json"
-    run timeout 330 python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=60 --config.checkpoint.every=60 --config.checkpoint.async_save=False --config.log.every=10
+    run timeout 300 python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=2 --config.checkpoint.every=2 --config.checkpoint.async_save=False --config.log.every=10
     cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
   wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
   demos)
     (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
-    run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --out /root/data ;;
+    run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --workers 8 --out /root/data ;;
   eval)
     run timeout 580 python evaluate.py --checkpoint /root/ck --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compile-workers 8 --out /root/ev
     cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null ;;

@@ -10,6 +10,10 @@ timestamps and task / episode / frame indices. A world's episode ends at the ste
 Each kept episode stores one sampled *training* paraphrase as its task description (tasks.jsonl,
 episodes.jsonl) and the task name in ``annotation.human.task_name``.
 
+``--workers N`` collects N tasks at once in threads (each task its own env, compiled programs and
+dataset; the same episodes as one at a time): the per-task XLA compiles, which dominate short runs
+on a GPU, then overlap each other and the other tasks' rollouts.
+
 Resumable: a re-run continues from the episodes already committed; batch numbers (hence seeds)
 continue from meta/collect.json and the stored episodes, so no episode is repeated. Finished tasks
 get meta/stats.json. Everything the env must provide is the `envs` contract of docs/interfaces.md.
@@ -19,7 +23,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -30,10 +36,10 @@ from dem_jax.data.writer import DatasetWriter, kitchen_features
 from envs.paraphrases import load_paraphrases
 
 
-def _progress(total: int, initial: int, desc: str):
+def _progress(total: int, initial: int, desc: str, position: int | None = None):
     from tqdm import tqdm
     return tqdm(total=total, initial=initial, desc=desc, unit="ep", dynamic_ncols=True,
-                file=sys.stderr)
+                file=sys.stderr, position=position)
 
 
 def auto_pix_fmt(resolution: int) -> str:
@@ -119,8 +125,12 @@ def _step_hook(bar, batch: int, horizon: int):
 def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution: int,
                  seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto",
                  max_batches: int | None = None, progress: bool = True,
-                 patience: float = 2.0) -> dict:
+                 patience: float = 2.0, stop: threading.Event | None = None,
+                 position: int | None = None) -> dict:
     """Collect ``task`` into ``<out>/<task>`` until it holds ``episodes`` episodes (resumable).
+
+    ``stop`` (set by another thread) ends the task after the batch in flight; ``position`` is the
+    progress bar's line when several tasks run at once.
 
     Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min"}.
     """
@@ -138,11 +148,12 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                      [int(r.get("batch", -1)) + 1 for r in writer.episodes])
     worlds = int(saved.get("worlds", 0))
     start_eps, t0 = writer.num_episodes, time.time()
-    bar = _progress(episodes, min(start_eps, episodes), task) if progress else None
+    bar = _progress(episodes, min(start_eps, episodes), task, position) if progress else None
     base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
     batches = 0
     try:
-        while writer.num_episodes < episodes and (max_batches is None or batches < max_batches):
+        while (writer.num_episodes < episodes and (max_batches is None or batches < max_batches)
+               and not (stop is not None and stop.is_set())):
             n, kept = rollout_batch(env, act, jax.random.fold_in(base, next_batch), writer, task,
                                     next_batch, seed, episodes - writer.num_episodes,
                                     on_commit=bar.update if bar else None,
@@ -184,7 +195,11 @@ def main(argv=None) -> int:
     p.add_argument("--patience", type=float, default=2.0,
                    help="drop the last quarter of a batch's worlds once they run longer than this "
                         "factor x the batch's longest kept episode (0: run all to the horizon)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="tasks collected at once in threads (their compiles overlap; same episodes)")
     args = p.parse_args(argv)
+    if args.workers < 1:
+        p.error(f"--workers must be >= 1, got {args.workers}")
 
     import jax
 
@@ -194,24 +209,38 @@ def main(argv=None) -> int:
     unknown = [t for t in names if t not in envs.TASKS]
     if unknown:
         p.error(f"unknown tasks {unknown}; known: {sorted(envs.TASKS)}")
-    summaries = []
-    for task in names:
+    t0 = time.time()
+    stop = threading.Event()
+
+    def one(i_task):
+        i, task = i_task
         env = envs.make(task, num_worlds=args.num_worlds, resolution=args.resolution, render=True)
         try:  # envs.expert(env) shares the env's model and world count; the contract takes a name
             expert = envs.expert(env)
         except (TypeError, ValueError, KeyError):
             expert = envs.expert(task)
-        act = jax.jit(expert.act)
-        summary = collect_task(task, env, act, args.out, args.episodes, args.resolution,
+        summary = collect_task(task, env, jax.jit(expert.act), args.out, args.episodes, args.resolution,
                                seed=args.seed, task_id=list(envs.TASKS).index(task), crf=args.crf,
                                pix_fmt=args.pix_fmt, max_batches=args.max_batches,
-                               patience=args.patience)
-        summaries.append(summary)
+                               patience=args.patience, stop=stop,
+                               position=i if args.workers > 1 else None)
         print(json.dumps(summary), flush=True)
+        return summary
+
+    if args.workers == 1:
+        summaries = [one(x) for x in enumerate(names)]
+    else:
+        pool = ThreadPoolExecutor(max_workers=min(args.workers, len(names)))
+        futures = [pool.submit(one, x) for x in enumerate(names)]
+        try:
+            summaries = [f.result() for f in futures]
+        finally:  # an error or Ctrl-C: the other tasks stop after their batch in flight (resumable)
+            stop.set()
+            pool.shutdown(wait=True, cancel_futures=True)
     total = sum(s["new_episodes"] for s in summaries)
-    secs = sum(s["seconds"] for s in summaries)
-    print(json.dumps({"new_episodes": total, "seconds": round(secs, 1),
-                      "episodes_per_min": round(60 * total / max(secs, 1e-9), 2)}))
+    wall = time.time() - t0
+    print(json.dumps({"new_episodes": total, "seconds": round(wall, 1), "workers": args.workers,
+                      "episodes_per_min": round(60 * total / max(wall, 1e-9), 2)}))
     return 0
 
 

@@ -152,3 +152,52 @@ def test_cli_runs_all_tasks_of_the_registry(tmp_path, monkeypatch, capsys):
     assert set(fridge.tasks.values()) - {"CloseFridge"} <= set(load_paraphrases()["CloseFridge"].train)
     with pytest.raises(SystemExit):
         collect.main(["--tasks", "NoSuchTask", "--out", str(tmp_path)])
+
+
+def _fake_registry(monkeypatch, fail=None):
+    monkeypatch.setattr(envs, "TASKS", {"OpenDrawer": object, "CloseFridge": object, "OpenCabinet": object},
+                        raising=False)
+
+    def make(task, **kw):
+        if task == fail:
+            raise RuntimeError(f"{task} failed to build")
+        return FakeEnv(kw["num_worlds"], kw["resolution"])
+    monkeypatch.setattr(envs, "make", make, raising=False)
+
+    class Expert:
+        act = staticmethod(fake_act)
+    monkeypatch.setattr(envs, "expert", lambda task: Expert(), raising=False)
+    monkeypatch.setattr(jax, "jit", lambda f: f)
+
+
+def _dataset_rows(root):
+    return [(e["length"], e["tasks"], e["batch"], e["world"]) for e in _episodes(root)]
+
+
+def test_workers_collect_the_same_episodes_as_one_at_a_time(tmp_path, monkeypatch, capsys):
+    _fake_registry(monkeypatch)
+    args = ["--tasks", "all", "--episodes", "5", "--resolution", "16", "--num-worlds", "4"]
+    assert collect.main(args + ["--out", str(tmp_path / "one")]) == 0
+    capsys.readouterr()
+    assert collect.main(args + ["--out", str(tmp_path / "three"), "--workers", "3"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert sorted(x["task"] for x in lines[:3]) == ["CloseFridge", "OpenCabinet", "OpenDrawer"]
+    assert lines[-1]["new_episodes"] == 15 and lines[-1]["workers"] == 3
+    for task in ("OpenDrawer", "CloseFridge", "OpenCabinet"):
+        assert _dataset_rows(tmp_path / "one" / task) == _dataset_rows(tmp_path / "three" / task)
+        one = LeRobotDataset(tmp_path / "one" / task)
+        three = LeRobotDataset(tmp_path / "three" / task)
+        for i in range(one.num_episodes):
+            a, b = one.read_lowdim(i, (collect.ACTION_KEY,)), three.read_lowdim(i, (collect.ACTION_KEY,))
+            for key in (collect.STATE_KEY, collect.ACTION_KEY):
+                np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_workers_surface_a_failing_task_and_reject_bad_counts(tmp_path, monkeypatch):
+    _fake_registry(monkeypatch, fail="CloseFridge")
+    with pytest.raises(RuntimeError, match="CloseFridge failed to build"):
+        collect.main(["--tasks", "all", "--episodes", "3", "--out", str(tmp_path), "--resolution", "16",
+                      "--num-worlds", "4", "--workers", "2"])
+    assert (tmp_path / "OpenDrawer" / "meta" / "collect.json").is_file()  # the other tasks' batches kept
+    with pytest.raises(SystemExit):
+        collect.main(["--workers", "0", "--out", str(tmp_path)])
