@@ -3,6 +3,7 @@
     python evaluate.py --checkpoint runs/x [--tasks all] [--episodes 100] [--num-envs 256]
                        [--resolution 256] [--replan 8] [--out runs/x/eval] [--videos 2]
     python evaluate.py --policy expert|random|zero --tasks OpenDrawer --episodes 16 --resolution 64
+    python evaluate.py --random-init dem.py:synthetic --set model.language_checkpoint=random   # timing only
 
 Every task's episodes run as batched rollouts inside one compiled ``lax.scan`` (physics, both cameras and
 the policy); instructions are held-out evaluation paraphrases; layouts come from the evaluation seed range
@@ -25,6 +26,11 @@ def parse_args(argv=None):
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="training workdir (or its checkpoints/ dir) to evaluate")
     src.add_argument("--policy", choices=("expert", "random", "zero"), help="a reference policy instead")
+    src.add_argument("--random-init", metavar="CONFIG",
+                     help="a training config's network with random weights (e.g. dem.py:synthetic): times the "
+                          "architecture in the closed loop; its actions are untrained")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override for --random-init (repeatable), e.g. model.language_checkpoint=random")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--tasks", default="all", help="'all' (implemented tasks) or comma-separated names")
     p.add_argument("--compile-workers", type=int, default=1,
@@ -51,9 +57,18 @@ def main(argv=None) -> int:
     import envs
     from dem_jax.evaluation import EVAL_SEED_OFFSET, evaluate, load_policy, to_markdown, write_reports
 
+    if args.set and not args.random_init:
+        sys.exit("evaluate.py: --set applies to --random-init only")
     if args.checkpoint:
         policy = load_policy(args.checkpoint, args.step)
         out = Path(args.out or Path(args.checkpoint) / "eval")
+    elif args.random_init:
+        from dem_jax.evaluation.checkpoint import random_init_policy
+        try:
+            policy = random_init_policy(args.random_init, args.set, seed=args.seed)[0]
+        except (ValueError, KeyError, FileNotFoundError) as e:
+            sys.exit(f"evaluate.py: --random-init {args.random_init}: {e}")
+        out = Path(args.out or "runs/eval_random_init")
     else:
         policy = args.policy
         out = Path(args.out or f"runs/eval_{args.policy}")

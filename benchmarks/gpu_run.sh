@@ -6,12 +6,13 @@
 #   python benchmarks/device_assets.py
 # Device calls (carry [".whl/gN", ".gpu"]):   bash benchmarks/gpu_run.sh STEP N
 #   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
-#             its profile + compiled HLO; no mujoco needed
+#             its profile + compiled HLO (QUICK=1: the cached A/B only); no mujoco needed
 #   train 2   batch 8/32/128 throughput (grouped-conv depthwise, packed) + a 2-step full-size train.py
 #             run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels 3  copy a wheel group only
 #   demos 4   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
-#   eval      closed-loop evaluation of /root/ck: every task x 100 episodes, 2 x 256^2 cameras
+#   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM): every task x 100
+#             episodes, 2 x 256^2 cameras
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
@@ -32,6 +33,7 @@ print(min(rows, key=lambda r: r["median_ms"])["variant"] if rows else "taps+pack
 PY
 )
     echo "$best" > /root/work/best.txt; say "fastest cached variant: $best"
+    [ -n "$QUICK" ] && exit 0  # QUICK=1: the cached A/B only
     run timeout 110 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
       --variants "$best"
     run timeout 110 python -m dem_jax.profiling --config full --variant "$best" --calls 30 --out /root/work/prof
@@ -48,7 +50,9 @@ PY
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
     run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --workers 8 --out /root/data ;;
   eval)
-    run timeout 580 python evaluate.py --checkpoint /root/ck --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compile-workers 8 --out /root/ev
+    src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
+    [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
+    run timeout 580 python evaluate.py $src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compile-workers 8 --out /root/ev
     cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null ;;
   sim)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16

@@ -2,6 +2,7 @@
 import json
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -105,4 +106,17 @@ def test_cli_reports_bad_tasks_and_needs_a_source(capsys):
         cli.main(["--policy", "zero", "--tasks", "NoSuchTask", "--out", "/nonexistent/never_written"])
     with pytest.raises(SystemExit):
         cli.main(["--tasks", "OpenDrawer"])  # neither --checkpoint nor --policy
-    assert "one of the arguments --checkpoint --policy is required" in capsys.readouterr().err
+    assert "one of the arguments --checkpoint --policy --random-init is required" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="--set applies to --random-init only"):
+        cli.main(["--policy", "zero", "--set", "model.head_dim=64"])
+    with pytest.raises(SystemExit, match="--random-init dem.py:tiny: .*no_such_field"):
+        cli.main(["--random-init", "dem.py:tiny", "--set", "model.no_such_field=1"])
+
+
+def test_random_init_policy_builds_the_configs_network():
+    from dem_jax.evaluation.checkpoint import random_init_policy
+    pol, model = random_init_policy("dem.py:tiny", ["data.image_size=32"])
+    assert pol.chunk == 16 and pol.params is model.params and set(pol.params) >= {"vision", "head"}
+    other, _ = random_init_policy("dem.py:tiny", ["data.image_size=32"], seed=1)
+    a, b = jax.tree.leaves(pol.params["head"]), jax.tree.leaves(other.params["head"])
+    assert any(not np.array_equal(x, y) for x, y in zip(a, b))  # the seed picks the weights

@@ -36,17 +36,9 @@ def _device_mb():
 
 
 def tiny_policy(image_size: int, seed: int = 0):
-    """(PolicyFn, params) of the dem.py:tiny architecture with random weights."""
-    import jax
-    from dem_jax.evaluation.checkpoint import policy_from_config
-    from dem_jax.training.config_loader import config_to_json_dict, load_config
-    from dem_jax.training.model import build_train_model
-    config = load_config("dem.py:tiny", [f"data.image_size={image_size}"])
-    stats = {"observation.state": {"mean": [0.0] * 16, "std": [1.0] * 16},
-             "action": {"mean": [0.0] * 12, "std": [0.3] * 12}}
-    model = build_train_model(config, stats, ["open the drawer"], jax.random.PRNGKey(seed))
-    pol = policy_from_config(config_to_json_dict(config), model.norm_stats, model.params, name="tiny (random)")
-    return pol, model
+    """(PolicyFn, TrainModel) of the dem.py:tiny architecture with random weights."""
+    from dem_jax.evaluation.checkpoint import random_init_policy
+    return random_init_policy("dem.py:tiny", [f"data.image_size={image_size}"], seed, name="tiny (random)")
 
 
 def main(argv=None) -> int:

@@ -3,7 +3,9 @@
 ``load_policy(workdir, step=None) -> PolicyFn`` restores params only (``checkpointing.restore_params``:
 ``params``, ``norm_stats`` and ``config`` items; no optimizer state) and rebuilds the same vision tower,
 language encoder, head and normalisers that the trainer built from the saved config.
-``policy_from_config(config, norm_stats, params)`` does the same from in-memory pieces (training hook).
+``policy_from_config(config, norm_stats, params)`` does the same from in-memory pieces (training hook);
+``random_init_policy("dem.py:synthetic", overrides)`` builds a config's policy with fresh random weights
+(to time an architecture in the closed loop before any training: ``evaluate.py --random-init``).
 
 The action function is pure: ``act(params, env_state, lang, rng)`` resizes/normalises the camera images
 inside (``preprocess_images`` to ``data.image_size``), runs vision + context + the head's sampler
@@ -142,3 +144,19 @@ def load_policy(path: str | Path, step: int | None = None, name: str | None = No
     params, norm_stats, config = restore_params(path, step)
     params = jax.tree.map(jnp.asarray, params)
     return policy_from_config(config, norm_stats, params, name=name or Path(path).name)
+
+
+def random_init_policy(config_spec: str, overrides=(), seed: int = 0, name: str | None = None):
+    """(PolicyFn, TrainModel) of training config ``config_spec`` (``"dem.py:synthetic"``) + ``key=value``
+    ``overrides`` with random weights (``build_train_model``'s init) and unit normalisation stats (state
+    16-D, action 12-D at std 0.3). Its actions are those of an untrained network: use it for timing."""
+    from dem_jax.training.config_loader import config_to_json_dict, load_config
+    from dem_jax.training.model import build_train_model
+    config = load_config(config_spec, list(overrides))
+    d = config.data
+    stats = {"observation.state": {"mean": [0.0] * int(d.state_dim), "std": [1.0] * int(d.state_dim)},
+             "action": {"mean": [0.0] * int(d.action_dim), "std": [0.3] * int(d.action_dim)}}
+    model = build_train_model(config, stats, ["open the drawer"], jax.random.PRNGKey(seed))
+    pol = policy_from_config(config_to_json_dict(config), model.norm_stats, model.params,
+                             name=name or f"{config_spec} (random init)")
+    return pol, model
