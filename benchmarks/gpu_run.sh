@@ -15,12 +15,29 @@
 #             episodes, 2 x 256^2 cameras
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
+# Background form (a job started with setsid outlives its call while the machine stays warm, so the
+# wheel transfers overlap the inference A/B):
+#   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background
+#   wheels 2 / wheels 3
+#   bg-eval 4    install the wheels, wait for the infer job, start eval in the background, wait for it
+#   poll NAME    wait up to 540 s for background job NAME (infer | eval | demos), copy its outputs
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
 run() { say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module " | tee -a "$OUT/log.txt"; }
 step=$1; group=$2
-[ -n "$group" ] && cp .whl/g"$group"/* /root/whl/
+bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, outputs in /root/work/NAME
+  mkdir -p /root/work/"$1"; say "background $1: gpu_run.sh $2"
+  (cd /root/repo && OUT=/root/work/$1 setsid nohup bash -c "bash benchmarks/gpu_run.sh $2; echo exit \$? > /root/work/$1.done" \
+    > /root/work/"$1".log 2>&1 < /dev/null &)
+}
+poll() {  # poll NAME SECONDS: wait for job NAME, then copy its outputs to $OUT
+  for ((i = 0; i < $2; i += 5)); do [ -e /root/work/"$1".done ] && break; sleep 5; done
+  for f in /root/work/"$1"/*; do [ -e "$f" ] && cp "$f" "$OUT/$([ "${f##*/}" = log.txt ] && echo "$1_log.txt" || echo "${f##*/}")"; done
+  tail -c 20000 /root/work/"$1".log > "$OUT/$1.log"
+  if [ -e /root/work/"$1".done ]; then say "$1 done: $(cat /root/work/"$1".done)"; else say "$1 still running"; fi
+}
+[[ "$group" =~ ^[0-9]+$ ]] && cp .whl/g"$group"/* /root/whl/
 case "$step" in
   infer)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
@@ -45,9 +62,16 @@ PY
     run timeout 300 python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=2 --config.checkpoint.every=2 --config.checkpoint.async_save=False --config.log.every=10
     cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
   wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
-  demos)
+  bg-infer)
+    mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && QUICK=1 bg infer infer ;;
+  bg-eval)
+    bash benchmarks/gpu_run.sh install; poll infer 360; bg eval eval; poll eval $((570 - SECONDS)) ;;
+  poll) poll "$group" $((570 - SECONDS)) ;;
+  install|demos)
     (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
+    python -c "import mujoco, warp, av, mujoco.mjx; print('wheels ok', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt"
+    [ "$step" = install ] && exit 0
     run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --workers 8 --out /root/data ;;
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
@@ -57,5 +81,5 @@ PY
   sim)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16
     run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only ;;
-  *) echo "usage: bash benchmarks/gpu_run.sh infer|train|wheels|demos|eval|sim [wheel group]"; exit 2 ;;
+  *) echo "usage: bash benchmarks/gpu_run.sh infer|train|wheels|install|demos|eval|sim|bg-infer|bg-eval|poll [wheel group | job]"; exit 2 ;;
 esac
