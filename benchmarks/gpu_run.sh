@@ -42,7 +42,7 @@ case "$step" in
   infer)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
     run timeout 300 python -m dem_jax.bench latency --config full --rows cached --json "$OUT/lat_cached.json" \
-      --variants taps+packed,taps+packedsmall,pallas+packedsmall
+      --variants "${VARIANTS:-taps+packed,taps+packedsmall,pallas+packedsmall}"
     best=$(python - "$OUT/lat_cached.json" <<'PY'
 import json, sys
 rows = [r for r in json.load(open(sys.argv[1]))["rows"] if "error" not in r]
@@ -63,7 +63,7 @@ PY
     cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
   wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
   bg-infer)
-    mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && QUICK=1 bg infer infer ;;
+    mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && QUICK=1 VARIANTS=$VARIANTS bg infer infer ;;
   bg-eval)
     bash benchmarks/gpu_run.sh install; poll infer 360; bg eval eval; poll eval $((570 - SECONDS)) ;;
   poll) poll "$group" $((570 - SECONDS)) ;;
