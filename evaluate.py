@@ -36,6 +36,9 @@ def parse_args(argv=None):
     p.add_argument("--compile-workers", type=int, default=1,
                    help="XLA compiles run at once (> 1: every task's program is lowered first and compiled in "
                         "threads while earlier tasks roll out; same results)")
+    p.add_argument("--one-program", action="store_true",
+                   help="every task in one mixed batch and one compiled program (--num-envs worlds per task; "
+                        "one compile instead of one per task; other layouts from the same seed range)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--num-envs", type=int, default=256, help="parallel worlds per batch")
     p.add_argument("--resolution", type=int, default=256, help="camera resolution S (S x S px)")
@@ -78,7 +81,7 @@ def main(argv=None) -> int:
                           seed=args.seed, seed_offset=EVAL_SEED_OFFSET if args.seed_offset is None
                           else args.seed_offset, video_dir=out / "videos" if args.videos else None,
                           video_episodes=args.videos, time_policy=not args.no_time_policy,
-                          compile_workers=args.compile_workers)
+                          compile_workers=args.compile_workers, one_program=args.one_program)
     except ValueError as e:
         sys.exit(f"evaluate.py: {e}")
     paths = write_reports(result, out, envs.CATEGORIES)

@@ -11,7 +11,7 @@
 #             run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels 3  copy a wheel group only
 #   demos 4   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
-#   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM): every task x 100
+#   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), all tasks in one program: x 100
 #             episodes, 2 x 256^2 cameras
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
@@ -65,7 +65,8 @@ PY
   bg-infer)
     mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && QUICK=1 VARIANTS=$VARIANTS bg infer infer ;;
   bg-eval)
-    bash benchmarks/gpu_run.sh install; poll infer 360; bg eval eval; poll eval $((570 - SECONDS)) ;;
+    bash benchmarks/gpu_run.sh install; poll infer 360
+    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg eval eval poll eval $((570 - SECONDS)) ;;
   poll) poll "$group" $((570 - SECONDS)) ;;
   install|demos)
     (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
@@ -76,7 +77,7 @@ PY
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
-    run timeout 580 python evaluate.py $src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compile-workers 8 --out /root/ev
+    run timeout 580 python evaluate.py $src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --one-program --out /root/ev
     cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null ;;
   sim)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16

@@ -67,6 +67,10 @@ class KitchenEnv:
         self.ids = ids_mod.make(self.mjm)
         self.ctx = Ctx(self.kit, self.ids)
         self.horizon = horizon or max(t.horizon for t in self.tasks)
+        # Episode length limit per task [control steps]: a mixed batch ends each world at its own task's
+        # horizon (capped by ``horizon``); one task honours an explicit ``horizon`` as given.
+        self.task_horizons = np.asarray([self.horizon if len(self.tasks) == 1 else min(t.horizon, self.horizon)
+                                         for t in self.tasks], np.int32)
         self.task_id = 0 if len(self.tasks) == 1 else None
         self.mx = mjx.put_model(self.mjm, impl=impl)
         if impl == "warp":
@@ -165,7 +169,7 @@ class KitchenEnv:
         latch = self._task_switch(info["task_id"], "latch", d, info)
         info = dict(info, latch=latch)
         succ = self._task_switch(info["task_id"], "success", d, info)
-        done = succ | (info["step"] >= self.horizon)
+        done = succ | (info["step"] >= jp.asarray(self.task_horizons)[info["task_id"]])
         return d, info, succ, ever | succ, done
 
     def _step(self, state: State, action: jax.Array, render: bool = True) -> State:

@@ -7,6 +7,12 @@ world's instruction is a held-out *evaluation* paraphrase (``envs/paraphrases.py
 the slot of the env's templated instruction filled in; language tokens are computed once per batch before
 the rollout. Envs and compiled rollouts live in an :class:`EvalCache`, so repeated evaluations (training
 hook) compile nothing new and keep memory flat.
+
+``one_program=True`` runs every task in ONE mixed batch instead (``envs.make(list_of_tasks)``: the
+kitchen model is shared, each world runs its own task's init / success / horizon): ``N`` worlds per task,
+``T x N`` in all, world ``w`` doing task ``w mod T``; one compile for all tasks instead of one per task,
+other layouts than the per-task runs (the same evaluation seed range), per-task wall / compile times are
+the shared program's divided by ``T``.
 """
 from __future__ import annotations
 
@@ -91,7 +97,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
              max_steps: int | None = None, seed: int = 0, seed_offset: int = EVAL_SEED_OFFSET,
              params: Any = None, video_dir: str | Path | None = None, video_episodes: int = 0,
              time_policy: bool = True, cache: EvalCache | None = None,
-             log: Callable[[str], None] | None = print, compile_workers: int = 1) -> dict:
+             log: Callable[[str], None] | None = print, compile_workers: int = 1,
+             one_program: bool = False) -> dict:
     """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
 
     Args:
@@ -105,6 +112,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       compile_workers: > 1 lowers every task's rollout first, then runs up to this many XLA compiles at
         once in threads while earlier tasks roll out (each task's program is compiled separately: one
         MJX model per task); the results are the same as with 1.
+      one_program: all tasks in one mixed batch and one compiled program (module docstring).
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
     stderr, mean_length, policy_ms_median/mean, compile_s, wall_s, steps_per_s, per-episode seeds,
     instructions, success, length), ``categories``, ``average``, ``totals``, ``videos``.
@@ -128,6 +136,12 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     label = policy.name if isinstance(policy, PolicyFn) else policy
     per_task, videos, t_all = {}, [], time.perf_counter()
 
+    todo = names  # tasks evaluated one program each
+    if one_program and len(names) > 1:
+        per_task = _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset,
+                                params, video_dir, k_video, time_policy, cache, render, label, log, videos)
+        todo = []
+
     def setup(task):
         env_key = (task, n, resolution, seed_offset, render)
         env = cache.env(*env_key)
@@ -147,16 +161,16 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     pending, first = {}, {}  # task -> future of its compile / its batch-0 inputs (compile_workers > 1)
     pool = None
     try:
-        if compile_workers > 1 and len(names) > 1:
+        if compile_workers > 1 and len(todo) > 1:
             from concurrent.futures import ThreadPoolExecutor
             pool = ThreadPoolExecutor(max_workers=compile_workers, thread_name_prefix="eval-compile")
-            for task in names:  # trace + lower here (Python), XLA compiles in the pool
+            for task in todo:  # trace + lower here (Python), XLA compiles in the pool
                 env, pol, p, ro = setup(task)
                 first[task] = batch_inputs(env, pol, task, 0)
                 state0, _, lang, k_roll = first[task]
                 ro.lower(p, state0, lang, k_roll)
                 pending[task] = pool.submit(ro.compile, p, state0, lang, k_roll)
-        for task in names:
+        for task in todo:
             env, pol, p, ro = setup(task)
             succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
             for b in range(batches):
@@ -185,12 +199,10 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                          policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
                          compile_s=compile_s, wall_s=wall, world_steps=steps,
                          steps_per_s=steps / wall if wall > 0 else None, num_worlds=n, batches=batches,
+                         replan=ro.replan,
                          episode_seeds=seeds, instructions=texts, episode_success=succ, episode_length=length)
             per_task[task] = entry
-            if log:
-                log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
-                    f"({100 * entry['success_rate']:.1f}%), mean length {entry['mean_length']:.1f}, "
-                    f"compile {compile_s:.1f}s, run {wall:.1f}s, {entry['steps_per_s'] or 0:.1f} world-steps/s")
+            _log_entry(log, label, task, entry)
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
@@ -201,6 +213,73 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
               "world_steps": steps, "steps_per_s": steps / wall if wall > 0 else None,
               "elapsed_s": time.perf_counter() - t_all}
     config = {"episodes": episodes, "num_envs": n, "resolution": resolution,
-              "replan": ro.replan, "max_steps": max_steps, "seed": seed, "seed_offset": seed_offset}
+              "replan": next(iter(per_task.values()))["replan"], "max_steps": max_steps, "seed": seed,
+              "seed_offset": seed_offset, "one_program": bool(one_program)}
     return {"policy": label, "config": config, "tasks": per_task, **summary, "totals": totals,
             "videos": videos}
+
+
+def _log_entry(log, label: str, task: str, entry: dict) -> None:
+    if log:
+        log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
+            f"({100 * entry['success_rate']:.1f}%), mean length {entry['mean_length']:.1f}, "
+            f"compile {entry['compile_s']:.1f}s, run {entry['wall_s']:.1f}s, "
+            f"{entry['steps_per_s'] or 0:.1f} world-steps/s")
+
+
+def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset, params,
+                 video_dir, k_video, time_policy, cache, render, label, log, videos) -> dict:
+    """``evaluate(one_program=True)``: T tasks x n worlds in one mixed env; world w does task w mod T."""
+    import envs
+    t_n = len(names)
+    env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
+    env = cache.env(*env_key)
+    pol = cache.policy(policy, env_key, env)
+    ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video * t_n,
+                       time_policy=time_policy)
+    p = pol.params if params is None else params
+    res = {t: {"succ": [], "length": [], "seeds": [], "texts": []} for t in names}
+    lat, wall, steps, compile_s = [], 0.0, 0, 0.0
+    for b in range(math.ceil(episodes / n)):
+        state0 = env.reset(jax.random.PRNGKey(seed + 2 * b))  # task_ids default: w mod T
+        templated = env.instruction(state0)
+        instr = [""] * (t_n * n)
+        for ti, task in enumerate(names):
+            for j, text in enumerate(eval_instructions(task, templated[ti::t_n], seed, b)):
+                instr[ti + j * t_n] = text
+        lang = pol.encode(instr) if pol.encode is not None else {}
+        k_roll = jax.random.PRNGKey(seed + 2 * b + 1)
+        if b == 0:
+            compile_s = ro.compile(p, state0, lang, k_roll)
+        out = ro(p, state0, lang, k_roll)
+        keep = min(n, episodes - b * n)
+        for ti, task in enumerate(names):
+            idx = np.arange(ti, t_n * n, t_n)[:keep]
+            r = res[task]
+            r["succ"] += out["success"][idx].tolist()
+            r["length"] += out["length"][idx].tolist()
+            r["seeds"] += out["seed"][idx].tolist()
+            r["texts"] += [instr[i] for i in idx]
+            if b == 0 and k_video:
+                from dem_jax.evaluation.video import write_episode_video
+                for j, w in enumerate(idx[:k_video]):
+                    frames = out["frames"][: int(out["length"][w]) + 1, w]
+                    path = Path(video_dir) / f"{task}_ep{j:03d}.mp4"
+                    write_episode_video(path, frames, instr[w], fps=1.0 / env.control_dt)
+                    videos.append(str(path))
+        lat += out["policy_ms"].tolist()
+        wall += out["wall_s"]
+        steps += out["world_steps"]
+    per_task = {}
+    for task in names:
+        r = res[task]
+        entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), r["succ"], r["length"])
+        entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
+                     policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
+                     compile_s=compile_s / t_n, wall_s=wall / t_n, world_steps=steps // t_n,
+                     steps_per_s=steps / wall if wall > 0 else None, num_worlds=n,
+                     batches=math.ceil(episodes / n), replan=ro.replan, episode_seeds=r["seeds"],
+                     instructions=r["texts"], episode_success=r["succ"], episode_length=r["length"])
+        per_task[task] = entry
+        _log_entry(log, label, task, entry)
+    return per_task
