@@ -65,7 +65,7 @@ PY
   bg-infer)
     mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && QUICK=1 VARIANTS=$VARIANTS bg infer infer ;;
   bg-eval)
-    bash benchmarks/gpu_run.sh install; poll infer 360
+    bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
     rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg eval eval poll eval $((570 - SECONDS)) ;;
   poll) poll "$group" $((570 - SECONDS)) ;;
   install|demos)
