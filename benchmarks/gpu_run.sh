@@ -20,7 +20,8 @@
 #   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background
 #   wheels 2 / wheels 3
 #   bg-eval 4    install the wheels, wait for the infer job, start eval in the background, wait for it
-#   poll NAME    wait up to 540 s for background job NAME (infer | eval | demos), copy its outputs
+#   bg-e2e 4     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
+#   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
@@ -67,6 +68,14 @@ PY
   bg-eval)
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
     rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg eval eval poll eval $((570 - SECONDS)) ;;
+  e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> one-program evaluation
+    run python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False
+    cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
+    run timeout 900 python evaluate.py --checkpoint /root/mid --tasks all --episodes 100 --num-envs 100 --resolution 128 --videos 1 --one-program --out /root/mid/eval
+    cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;
+  bg-e2e)
+    bash benchmarks/gpu_run.sh install
+    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg e2e e2e; poll e2e $((570 - SECONDS)) ;;
   poll) poll "$group" $((570 - SECONDS)) ;;
   install|demos)
     (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)

@@ -7,11 +7,15 @@ Run:
   python train.py --config dem.py --config.batch_size=128 --config.optim.head_lr=2e-4   # overrides
 Variants (``:arg``): ``tiny`` (small ConvNeXt + small head + embedded MiniLM, 64^2 images, 2 tasks, minutes on
 CPU), ``test`` (synthetic data, microscopic model; tests), ``synthetic`` (the full model on synthetic batches,
-for benchmarking without a dataset). Ablation rows live in ``configs/ablations/``.
+for benchmarking without a dataset), ``mid`` (ConvNeXt-T + small head at 128^2 on all 8 tasks, generates 50 demos
+per task with 8 collectors, stops after 10 minutes: the end-to-end GPU run). Ablation rows live in
+``configs/ablations/``.
 """
 import ml_collections
 
 TINY_TASKS = ("OpenDrawer", "TurnOnSinkFaucet")  # two registered envs.TASKS with reliable experts
+MID_TASKS = ("OpenDrawer", "TurnOnSinkFaucet", "TurnOnMicrowave", "NavigateKitchen", "PickPlaceCounterToCabinet",
+             "CoffeeSetupMug", "OpenCabinet", "TurnOffStove")  # every implemented task (envs.TASKS)
 
 
 def get_config(arg=None):
@@ -19,6 +23,8 @@ def get_config(arg=None):
     c.seed = 0                      # PRNG seed: init, per-step noise (fold_in(step)), data order
     c.total_steps = 300_000         # optimizer steps; the cosine schedule reaches 0 here
     c.batch_size = 64               # global batch (split over all devices; must divide evenly)
+    c.max_minutes = 0.0             # stop with a checkpoint after this much training wall time [min] (0 = off;
+                                    # the lr schedule still spans total_steps; a re-run resumes)
 
     c.data = ml_collections.ConfigDict()
     c.data.source = "lerobot"       # "lerobot" (kitchen demos on disk) | "synthetic" (generated batches)
@@ -37,6 +43,7 @@ def get_config(arg=None):
     c.data.collect.resolution = 256  # render resolution of generated demos [px]
     c.data.collect.num_worlds = 8    # parallel MJX worlds while collecting
     c.data.collect.seed = 0          # collection seed (scene layouts)
+    c.data.collect.workers = 1       # tasks collected at once (threads; their compiles overlap)
 
     c.model = ml_collections.ConfigDict()
     c.model.vision = "dinov3_convnext_base"   # dem_jax.vision.NAMES entry
@@ -105,7 +112,32 @@ def get_config(arg=None):
     if arg == "synthetic":
         c.data.source = "synthetic"
         return c
-    raise ValueError(f"unknown dem.py variant {arg!r}; expected one of: tiny, test, synthetic")
+    if arg == "mid":
+        return _mid(c)
+    raise ValueError(f"unknown dem.py variant {arg!r}; expected one of: tiny, test, synthetic, mid")
+
+
+def _mid(c):
+    """Mid-size DEM for a short one-GPU run end to end: demos of every task at 128^2 -> 10 min of training."""
+    c.total_steps = 20_000
+    c.max_minutes = 10.0
+    c.data.dataset_dir = "data/kitchen_mid"
+    c.data.tasks = MID_TASKS
+    c.data.image_size = 128
+    c.data.num_workers = 8
+    c.data.generate_if_missing = True
+    c.data.collect.episodes_per_task = 50
+    c.data.collect.resolution = 128
+    c.data.collect.num_worlds = 64
+    c.data.collect.workers = 8
+    c.model.vision = "dinov3_convnext_tiny"
+    c.model.language = "minilm"
+    c.model.head_size = "small"
+    c.optim.head_lr = 3e-4
+    c.optim.vision_lr = 1e-4
+    c.checkpoint.every = 1000
+    c.log.every = 50
+    return c
 
 
 def _tiny(c):

@@ -59,6 +59,13 @@ def test_train_then_exact_resume_in_process(tmp_path):
     assert again["start_step"] == 0
 
 
+def test_max_minutes_stops_with_a_checkpoint(tmp_path):
+    out = train(_cfg("max_minutes=1e-9"), tmp_path)  # out of time after the first step
+    assert out["end_step"] == 1 and sorted(out["losses"]) == [1]
+    from dem_jax.training.checkpointing import Checkpointer
+    assert Checkpointer(tmp_path / "checkpoints", every=3).latest_step() == 1
+
+
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
     orig = synthetic_data.SyntheticSource.__next__
 

@@ -70,6 +70,7 @@ def generate_demos(config, tasks: list[str]) -> None:
           "per task with the scripted experts", flush=True)
     rc = collect.main(["--tasks", ",".join(tasks), "--episodes", str(c.episodes_per_task),
                        "--out", str(d.dataset_dir), "--resolution", str(c.resolution),
-                       "--num-worlds", str(c.num_worlds), "--seed", str(c.seed)])
+                       "--num-worlds", str(c.num_worlds), "--seed", str(c.seed),
+                       "--workers", str(c.get("workers", 1))])
     if rc:
         raise RuntimeError(f"demonstration collection failed (envs.collect exit code {rc})")

@@ -88,7 +88,8 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
     """Train ``config`` in ``workdir`` (auto-resume from its latest checkpoint unless ``overwrite``).
 
     ``stop_after``: stop (after saving) once this many total steps are done, without changing the schedule
-    (used to test interruption). Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
+    (used to test interruption). ``config.max_minutes`` > 0 stops the same way (checkpoint, then return)
+    at the first step that ends that many minutes after the loop started (compile included). Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
     Raises :class:`NonFiniteError` on a non-finite metric (pending saves are finished first).
     Logged metrics also carry ``data_wait_ms``: the mean host time per step spent waiting for the data
     source (and its transfer) since the previous log (near 0 when the loader keeps up).
@@ -146,6 +147,8 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
             waits.clear()
 
     step = start
+    max_s = 60.0 * float(config.get("max_minutes", 0) or 0)
+    t_loop = time.perf_counter()
     try:
         while step < total:
             t_wait = time.perf_counter()
@@ -154,7 +157,8 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
             params, opt_state, metrics = step_fn(params, opt_state, consts, batch, rng, jnp.int32(step))
             step += 1
             pending.append((step, metrics))
-            final = step == total
+            out_of_time = max_s > 0 and time.perf_counter() - t_loop >= max_s
+            final = step == total or out_of_time
             save = ckpt.should_save(step, final=final)
             if save or final or (config.log.every and step % config.log.every == 0):
                 drain(step)
@@ -165,6 +169,10 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
                 last_good = step
             if evaluator is not None and step % config.eval.every == 0:
                 log.log_eval(step, evaluator(params, step))
+            if out_of_time and step < total:
+                log.write(f"[train] max_minutes={config.max_minutes} reached at step {step}: checkpoint saved, "
+                          "stopping (a re-run resumes)")
+                break
     finally:
         ckpt.close()
         if hasattr(source, "close"):
