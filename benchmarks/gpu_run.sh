@@ -67,7 +67,7 @@ PY
     mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && QUICK=1 VARIANTS=$VARIANTS bg infer infer ;;
   bg-eval)
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
-    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg eval eval poll eval $((570 - SECONDS)) ;;
+    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg eval eval poll eval $((${DEADLINE:-570} - SECONDS)) ;;
   e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> one-program evaluation
     run python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
@@ -75,8 +75,8 @@ PY
     cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;
   bg-e2e)
     bash benchmarks/gpu_run.sh install
-    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg e2e e2e; poll e2e $((570 - SECONDS)) ;;
-  poll) poll "$group" $((570 - SECONDS)) ;;
+    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg e2e e2e; poll e2e $((${DEADLINE:-570} - SECONDS)) ;;
+  poll) poll "$group" $((${DEADLINE:-570} - SECONDS)) ;;
   install|demos)
     (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
