@@ -101,7 +101,8 @@ def get_config(arg=None):
     c.eval.evaluator = "dem_jax.evaluation.hook:make_training_evaluator"  # "module:factory" ("" = none)
     c.eval.every = 0                # evaluate every N steps (0 = never)
     c.eval.episodes_per_task = 10   # closed-loop episodes per task
-    c.eval.num_worlds = 16          # parallel MJX worlds during evaluation
+    c.eval.num_worlds = 16          # parallel MJX worlds during evaluation (per task with one_program)
+    c.eval.one_program = False      # all tasks in one mixed batch: one compile instead of one per task
 
     if arg in (None, ""):
         return c
