@@ -1,13 +1,16 @@
-"""notebooks/quickstart.ipynb executes top to bottom on CPU (nbclient) and evaluates both policies."""
+"""notebooks/quickstart.ipynb executes top to bottom on CPU (nbclient) and evaluates both policies (slow:
+~110 s on a 2-core CPU, moved out of the default suite to keep CI well inside 30 minutes)."""
 import os
 from pathlib import Path
 
 import nbformat
+import pytest
 from nbclient import NotebookClient
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_quickstart_notebook_executes(tmp_path):
     nb = nbformat.read(ROOT / "notebooks" / "quickstart.ipynb", as_version=4)
     env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
