@@ -89,7 +89,8 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
 
     ``stop_after``: stop (after saving) once this many total steps are done, without changing the schedule
     (used to test interruption). ``config.max_minutes`` > 0 stops the same way (checkpoint, then return)
-    at the first step that ends that many minutes after the loop started (compile included). Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
+    at the first step that ends that many minutes after the loop started (compile included).
+    Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
     Raises :class:`NonFiniteError` on a non-finite metric (pending saves are finished first).
     Logged metrics also carry ``data_wait_ms``: the mean host time per step spent waiting for the data
     source (and its transfer) since the previous log (near 0 when the loader keeps up).
