@@ -32,6 +32,9 @@ bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, 
   (cd /root/repo && OUT=/root/work/$1 setsid nohup bash -c "bash benchmarks/gpu_run.sh $2; echo exit \$? > /root/work/$1.done" \
     > /root/work/"$1".log 2>&1 < /dev/null &)
 }
+copy_repo() {  # this call's checkout (without the wheels) -> /root/repo, where background jobs run
+  rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/
+}
 poll() {  # poll NAME SECONDS: wait for job NAME, then copy its outputs to $OUT
   for ((i = 0; i < $2; i += 5)); do [ -e /root/work/"$1".done ] && break; sleep 5; done
   for f in /root/work/"$1"/*; do [ -e "$f" ] && cp "$f" "$OUT/$([ "${f##*/}" = log.txt ] && echo "$1_log.txt" || echo "${f##*/}")"; done
@@ -64,10 +67,10 @@ PY
     cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
   wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
   bg-infer)
-    mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && QUICK=1 VARIANTS=$VARIANTS bg infer infer ;;
+    copy_repo && QUICK=1 VARIANTS=$VARIANTS bg infer infer ;;
   bg-eval)
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
-    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg eval eval poll eval $((${DEADLINE:-570} - SECONDS)) ;;
+    copy_repo && bg eval eval; poll eval $((${DEADLINE:-570} - SECONDS)) ;;
   e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> one-program evaluation
     run python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
@@ -75,7 +78,7 @@ PY
     cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;
   bg-e2e)
     bash benchmarks/gpu_run.sh install
-    rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/ && bg e2e e2e; poll e2e $((${DEADLINE:-570} - SECONDS)) ;;
+    copy_repo && bg e2e e2e; poll e2e $((${DEADLINE:-570} - SECONDS)) ;;
   poll) poll "$group" $((${DEADLINE:-570} - SECONDS)) ;;
   install|demos)
     (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
