@@ -188,21 +188,10 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 wall += out["wall_s"]
                 steps += out["world_steps"]
                 if b == 0 and k_video:
-                    from dem_jax.evaluation.video import write_episode_video
-                    for i in range(k_video):
-                        frames = out["frames"][: int(out["length"][i]) + 1, i]
-                        path = Path(video_dir) / f"{task}_ep{i:03d}.mp4"
-                        write_episode_video(path, frames, instr[i], fps=1.0 / env.control_dt)
-                        videos.append(str(path))
-            entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), succ, length)
-            entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
-                         policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
-                         compile_s=compile_s, wall_s=wall, world_steps=steps,
-                         steps_per_s=steps / wall if wall > 0 else None, num_worlds=n, batches=batches,
-                         replan=ro.replan,
-                         episode_seeds=seeds, instructions=texts, episode_success=succ, episode_length=length)
-            per_task[task] = entry
-            _log_entry(log, label, task, entry)
+                    _write_videos(videos, video_dir, task, out, range(k_video), instr, env.control_dt)
+            per_task[task] = _task_entry(task, succ, length, seeds, texts, lat, compile_s, wall, steps, n,
+                                         batches, ro.replan)
+            _log_entry(log, label, task, per_task[task])
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
@@ -219,6 +208,28 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
             "videos": videos}
 
 
+def _task_entry(task, succ, length, seeds, texts, lat, compile_s, wall, steps, n, batches, replan) -> dict:
+    """A task's results entry: ``report.task_entry`` + latencies, times, world-steps and per-episode lists."""
+    import envs
+    entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), succ, length)
+    entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
+                 policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
+                 compile_s=compile_s, wall_s=wall, world_steps=steps,
+                 steps_per_s=steps / wall if wall > 0 else None, num_worlds=n, batches=batches, replan=replan,
+                 episode_seeds=seeds, instructions=texts, episode_success=succ, episode_length=length)
+    return entry
+
+
+def _write_videos(videos: list, video_dir, task: str, out: dict, worlds, instr, control_dt: float) -> None:
+    """MP4 of each world in ``worlds`` (its frames up to its episode end) as ``<task>_ep<j>.mp4``."""
+    from dem_jax.evaluation.video import write_episode_video
+    for j, w in enumerate(worlds):
+        frames = out["frames"][: int(out["length"][w]) + 1, w]
+        path = Path(video_dir) / f"{task}_ep{j:03d}.mp4"
+        write_episode_video(path, frames, instr[w], fps=1.0 / control_dt)
+        videos.append(str(path))
+
+
 def _log_entry(log, label: str, task: str, entry: dict) -> None:
     if log:
         log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
@@ -230,7 +241,6 @@ def _log_entry(log, label: str, task: str, entry: dict) -> None:
 def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset, params,
                  video_dir, k_video, time_policy, cache, render, label, log, videos) -> dict:
     """``evaluate(one_program=True)``: T tasks x n worlds in one mixed env; world w does task w mod T."""
-    import envs
     t_n = len(names)
     env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
     env = cache.env(*env_key)
@@ -261,25 +271,14 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
             r["seeds"] += out["seed"][idx].tolist()
             r["texts"] += [instr[i] for i in idx]
             if b == 0 and k_video:
-                from dem_jax.evaluation.video import write_episode_video
-                for j, w in enumerate(idx[:k_video]):
-                    frames = out["frames"][: int(out["length"][w]) + 1, w]
-                    path = Path(video_dir) / f"{task}_ep{j:03d}.mp4"
-                    write_episode_video(path, frames, instr[w], fps=1.0 / env.control_dt)
-                    videos.append(str(path))
+                _write_videos(videos, video_dir, task, out, idx[:k_video], instr, env.control_dt)
         lat += out["policy_ms"].tolist()
         wall += out["wall_s"]
         steps += out["world_steps"]
     per_task = {}
-    for task in names:
+    for task in names:  # each task's share of the one program: compile, wall time and world-steps / T
         r = res[task]
-        entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), r["succ"], r["length"])
-        entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
-                     policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
-                     compile_s=compile_s / t_n, wall_s=wall / t_n, world_steps=steps // t_n,
-                     steps_per_s=steps / wall if wall > 0 else None, num_worlds=n,
-                     batches=math.ceil(episodes / n), replan=ro.replan, episode_seeds=r["seeds"],
-                     instructions=r["texts"], episode_success=r["succ"], episode_length=r["length"])
-        per_task[task] = entry
-        _log_entry(log, label, task, entry)
+        per_task[task] = _task_entry(task, r["succ"], r["length"], r["seeds"], r["texts"], lat, compile_s / t_n,
+                                     wall / t_n, steps // t_n, n, math.ceil(episodes / n), ro.replan)
+        _log_entry(log, label, task, per_task[task])
     return per_task
