@@ -2,14 +2,16 @@
 # One lent-GPU session of docs/performance.md, as consecutive device calls (a machine goes back after ~30 s idle).
 # Prepare here first:
 #   ../shared/tools/device-wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh ml-collections av
-#   (then repack .whl/g* into groups of <= 57 MB: each call carries the repo + one group + .gpu)
+#   (then repack into .whl/g1..g3 of <= 57 MB each: each call carries the repo + one group + .gpu; warp as
+#   warp_lite.zip = its wheel without bin/warp.so and bin/warp-clang.so, plus those two as .so.xz (xz -9e),
+#   split into .partNN files where one is larger than a group)
 #   python benchmarks/device_assets.py
 # Device calls (carry [".whl/gN", ".gpu"]):   bash benchmarks/gpu_run.sh STEP N
 #   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
 #             its profile + compiled HLO (QUICK=1: the cached A/B only); no mujoco needed
 #   train 2   batch 8/32/128 throughput (grouped-conv depthwise, packed) + a 2-step full-size train.py
 #             run -> /root/ck (the checkpoint the evaluation step loads)
-#   wheels 3  copy a wheel group only
+#   wheels 2  copy a wheel group only
 #   demos 4   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), all tasks in one program: x 100
 #             episodes, 2 x 256^2 cameras
@@ -18,9 +20,9 @@
 # Background form (a job started with setsid outlives its call while the machine stays warm, so the
 # wheel transfers overlap the inference A/B):
 #   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background
-#   wheels 2 / wheels 3
-#   bg-eval 4    install the wheels, wait for the infer job, start eval in the background, wait for it
-#   bg-e2e 4     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
+#   wheels 2
+#   bg-eval 3    install the wheels, wait for the infer job, start eval in the background, wait for it
+#   bg-e2e 3     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
@@ -83,6 +85,12 @@ PY
   install|demos)
     (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
+    # warp travels as its wheel without the two libraries (warp_lite.zip) + the libraries xz-compressed (163 MB in
+    # all instead of 205: three calls carry every wheel)
+    for z in /root/whl/*_lite.zip; do [ -e "$z" ] && python3 -m zipfile -e "$z" /tmp/site; done
+    for x in /root/whl/*.so.xz; do [ -e "$x" ] || continue; so=/tmp/site/warp/bin/$(basename "${x%.xz}")
+      mkdir -p /tmp/site/warp/bin; python3 -c "import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], 'wb'))" "$x" "$so"
+      chmod 755 "$so"; done
     python -c "import mujoco, warp, av, mujoco.mjx; print('wheels ok', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt"
     [ "$step" = install ] && exit 0
     run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --workers 8 --out /root/data ;;
