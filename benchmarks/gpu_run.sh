@@ -48,8 +48,8 @@ poll() {  # poll NAME SECONDS: wait for job NAME, then copy its outputs to $OUT
 case "$step" in
   infer)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
-    run timeout 300 python -m dem_jax.bench latency --config full --rows cached --json "$OUT/lat_cached.json" \
-      --variants "${VARIANTS:-taps+packed,taps+packedsmall,pallas+packedsmall}"
+    run timeout 420 python -m dem_jax.bench latency --config full --rows cached --json "$OUT/lat_cached.json" \
+      --variants "${VARIANTS:-taps+packed,taps+packedsmall,taps+packed+fold,taps+packedsmall+fold,mixed+packedsmall+fold}"
     best=$(python - "$OUT/lat_cached.json" <<'PY'
 import json, sys
 rows = [r for r in json.load(open(sys.argv[1]))["rows"] if "error" not in r]

@@ -102,9 +102,10 @@ def parse_variant(spec: str) -> dict:
 
     ``+``-joined tokens: a depthwise impl (``vision.convnext.DEPTHWISE_IMPLS``; default taps), ``matmul``
     (stem / downsample as matmuls), ``packed`` (packed weights), ``packedsmall`` (only weights of <=
-    :data:`SMALL` elements packed, the matmul weights passed separately), ``generic`` (no fast head).
+    :data:`SMALL` elements packed, the matmul weights passed separately), ``generic`` (no fast head),
+    ``fold`` (ConvNeXt LN affine + gamma folded into the matmuls, :attr:`PolicyConfig.vision_fold`).
     """
-    out = dict(depthwise="taps", downsample="conv", packed=False, fast_head=True)
+    out = dict(depthwise="taps", downsample="conv", packed=False, fast_head=True, fold=False)
     for tok in filter(None, spec.split("+")):
         if tok in DEPTHWISE_IMPLS:
             out["depthwise"] = tok
@@ -116,22 +117,25 @@ def parse_variant(spec: str) -> dict:
             out["packed"] = SMALL
         elif tok == "generic":
             out["fast_head"] = False
+        elif tok == "fold":
+            out["fold"] = True
         else:
             raise ValueError(f"unknown variant token {tok!r} in {spec!r}: expected one of {DEPTHWISE_IMPLS}, "
-                             "matmul, packed, packedsmall, generic")
+                             "matmul, packed, packedsmall, generic, fold")
     return out
 
 
 def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
                  depthwise: str = "taps", base: Policy | None = None, fast_head: bool = True,
-                 packed: bool | int = False, downsample: str = "conv") -> Policy:
+                 packed: bool | int = False, downsample: str = "conv", fold: bool = False) -> Policy:
     """The benchmark policy of ``config`` (random weights, head branches opened so every layer works).
 
     ``per_step``: the language encoder runs inside the call. ``base``: reuse its params/encoder.
     ``fast_head``: :attr:`PolicyConfig.fast_head` (precomputed modulations, one K|V matmul); ``packed``:
     :attr:`PolicyConfig.packed_weights` (True), or an int: pack only weights of <= that many elements;
     ``depthwise`` / ``downsample``: the ConvNeXt implementations
-    (:attr:`PolicyConfig.vision_depthwise` / ``vision_downsample``; same weights).
+    (:attr:`PolicyConfig.vision_depthwise` / ``vision_downsample``; same weights); ``fold``:
+    :attr:`PolicyConfig.vision_fold`.
     """
     cfg, lang_kw = _configs(config)
     cfg.inference_dtype, cfg.language_vocab = dtype, vocab
@@ -145,7 +149,7 @@ def bench_policy(config: str, per_step: bool, dtype: str = "bfloat16", seed: int
         base.params["head"] = jax.tree.map(lambda x: x + 0.01, base.params["head"])
     cfg_m = PolicyConfig(**{**cfg.to_dict(), "language_per_step": per_step, "fast_head": fast_head,
                             "packed_weights": bool(packed), "vision_depthwise": depthwise,
-                            "vision_downsample": downsample,
+                            "vision_downsample": downsample, "vision_fold": fold,
                             "packed_max_elems": None if isinstance(packed, bool) else int(packed)})
     return Policy(cfg_m, base.params, base.normalizers, base.language)
 
@@ -154,7 +158,7 @@ def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int 
             dtype: str = "bfloat16", seed: int = 0, vocab: str | None = None,
             depthwise: str = "taps", modes: tuple[bool, ...] = (False, True), fast_head: bool = True,
             on_row=None, packed: bool | int = False, downsample: str = "conv", base: Policy | None = None,
-            variant: str = "") -> list[dict]:
+            variant: str = "", fold: bool = False) -> list[dict]:
     """Benchmark rows (one per mode and batch size); see the module docstring.
 
     ``modes``: which rows, False = cached, True = per-step. ``on_row(rows)`` is called after each row
@@ -163,7 +167,7 @@ def latency(config: str = "small", batches: tuple[int, ...] = (1,), warmup: int 
     """
     rows = []
     for per_step in modes:
-        pol = bench_policy(config, per_step, dtype, seed, vocab, depthwise, base, fast_head, packed, downsample)
+        pol = bench_policy(config, per_step, dtype, seed, vocab, depthwise, base, fast_head, packed, downsample, fold)
         base, cfg = pol, pol.config
         for b in batches:
             rng = np.random.default_rng(seed)

@@ -23,7 +23,7 @@ from dem_jax.heads.meanflow import meanflow_loss, sample, sample_times
 from dem_jax.heads.transformer import context_kv, inference_constants
 from dem_jax.normalization import ChainedNormalizer, Normalizer, fit_chain
 from dem_jax.packing import pack, unpack
-from dem_jax.vision import build_vision, preprocess_images
+from dem_jax.vision import build_vision, fold_convnext, preprocess_images
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 #: fields of the reference ``DEMConfig`` (written to dem-v1 checkpoints).
@@ -74,13 +74,13 @@ class PolicyConfig:
     language_per_step: bool = False
     nfe: int = 1
     head_dims: tuple | None = None  # (d, depth, heads) overriding head_size (small test heads)
-    vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise impl: "taps" (fused, faster on GPU) | "conv" |
-    #   "pallas" (an inference-only Pallas kernel; training uses taps)
+    vision_depthwise: str = "taps"  # ConvNeXt 7x7 depthwise: "taps" (fused) | "conv" | "mixed" | "pallas" (inference)
     vision_downsample: str = "conv"  # ConvNeXt stem / downsample convs: "conv" (cuDNN on GPU) | "matmul"
     fast_head: bool = True  # inference: AdaLN modulations precomputed at load, one K|V matmul for all blocks
     packed_weights: bool = True  # inference: vision/head weights passed as one buffer per dtype (fewer jit args;
     #   H200 run D: cached call 3.40 -> 2.70 ms, per-step 6.43 -> 4.79 ms, same actions)
     packed_max_elems: int | None = None  # with packed_weights: pack only weights of <= this many elements
+    vision_fold: bool = False  # inference: ConvNeXt blocks' LN affine + gamma folded into their matmuls at load
 
     @classmethod
     def from_dict(cls, d: dict, ignore_unknown: bool = False) -> "PolicyConfig":
@@ -101,9 +101,9 @@ class PolicyConfig:
 
 
 def _dtype(name: str):
-    if name not in _DTYPES:
-        raise ValueError(f"unknown dtype {name!r}; expected one of {sorted(_DTYPES)}")
-    return _DTYPES[name]
+    if name in _DTYPES:
+        return _DTYPES[name]
+    raise ValueError(f"unknown dtype {name!r}; expected one of {sorted(_DTYPES)}")
 
 
 def build_language(config: PolicyConfig):
@@ -138,7 +138,7 @@ class Policy:
         convnext = c.vision_encoder.startswith(("dinov3_convnext", "convnext"))
         dw = {"depthwise": c.vision_depthwise, "downsample": c.vision_downsample} if convnext else {}
         self.vision = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.inference_dtype), out_stage=stage,
-                                   **dw)
+                                   **dw, **({"folded": True} if convnext and c.vision_fold else {}))
         if convnext and c.vision_depthwise == "pallas":  # the Pallas kernel has no gradients
             dw["depthwise"] = "taps"
         self.vision_train = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.train_vision_dtype),
@@ -180,7 +180,7 @@ class Policy:
         k_vis, k_head = jax.random.split(rng)
         pol = cls(config, {}, None, language)
         if config.vision_checkpoint:
-            vis = pol.vision.load(config.vision_checkpoint)
+            vis = pol.vision_train.load(config.vision_checkpoint)  # unfolded params
         else:
             vis = pol.vision_train.init(k_vis, config.image_size)  # same params; never the Pallas kernels
         params = {"vision": vis, "head": init_head(pol.head, k_head)["params"]}
@@ -228,7 +228,9 @@ class Policy:
             dt = _dtype(self.config.inference_dtype)
             def to(tree, d):
                 return jax.tree.map(lambda x: x.astype(d) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
-            cast = {k: to(v, dt) for k, v in self.params.items() if k in ("vision", "head")}
+            fold = getattr(self.vision.module, "folded", False) and "vision" in self.params  # config.vision_fold
+            src = {**self.params, "vision": fold_convnext(self.params["vision"])} if fold else self.params
+            cast = {k: to(v, dt) for k, v in src.items() if k in ("vision", "head")}
             if self.config.fast_head and "head" in self.params:
                 cast["head_fast"] = inference_constants(self.head, self.params["head"],
                                                         sample_times(self.config.nfe), dt)
@@ -240,9 +242,8 @@ class Policy:
         return self._infer_cache[1]
 
     def call_params(self) -> dict:
-        """What ``act`` passes to the jitted function: :meth:`inference_params`, or with
-        ``config.packed_weights`` its vision / head / head_fast (and, per-step, language) weights packed into
-        one buffer per dtype
+        """What ``act`` passes to the jitted function: :meth:`inference_params`, or with ``config.packed_weights``
+        its vision / head / head_fast (and, per-step, language) weights packed into one buffer per dtype
         (:mod:`dem_jax.packing`; unpacked inside the program, same numbers)."""
         ip = self.inference_params()
         if not self.config.packed_weights:

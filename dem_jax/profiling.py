@@ -127,11 +127,11 @@ def summarise(events: list[dict], names: dict[str, str], calls: int, depth: int 
 
 def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype: str = "bfloat16",
             depthwise: str = "taps", warmup: int = 20, depth: int = 6, fast_head: bool = True,
-            packed: bool | int = False, downsample: str = "conv") -> dict:
+            packed: bool | int = False, downsample: str = "conv", fold: bool = False) -> dict:
     """Trace ``calls`` calls of the benchmark policy; returns the summary (see module docstring)."""
     from dem_jax.bench import INSTRUCTION, bench_policy
     pol = bench_policy(config, per_step, dtype=dtype, depthwise=depthwise, fast_head=fast_head, packed=packed,
-                       downsample=downsample)
+                       downsample=downsample, fold=fold)
     cfg = pol.config
     rng = np.random.default_rng(0)
     imgs = jax.device_put(rng.integers(0, 256, (batch, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), np.uint8))
@@ -200,7 +200,7 @@ def main(argv=None) -> int:
         ap.error(str(e))
     config = a.config if a.config != "auto" else ("small" if jax.devices()[0].platform == "cpu" else "full")
     s = profile(config, a.batch, a.per_step, a.calls, a.out, a.dtype, v["depthwise"], a.warmup, a.depth,
-                v["fast_head"], v["packed"], v["downsample"])
+                v["fast_head"], v["packed"], v["downsample"], v["fold"])
     print(table(s))
     print(f"wrote {os.path.join(a.out, 'profile_summary.json')}", file=sys.stderr)
     return 0

@@ -104,7 +104,7 @@ def policy_state_dict(policy: Policy, include_frozen: bool = False) -> tuple[dic
     if c.freeze_vision and c.vision_checkpoint and not include_frozen:
         omitted.append("vision.")
     else:
-        sd.update(hf.export_with_rules(jax.device_get(policy.params["vision"]), policy.vision.rules(),
+        sd.update(hf.export_with_rules(jax.device_get(policy.params["vision"]), policy.vision_train.rules(),
                                        "vision.model."))
     lang = policy.language
     rules = _language_rules(lang) if lang is not None else None
@@ -166,9 +166,9 @@ def policy_from_checkpoint(ck: Mapping, language=None, **overrides) -> Policy:
     head_shapes = jax.eval_shape(lambda k: init_head(pol.head, k), jax.random.key(0))["params"]
     params = {"head": head_from_state_dict(groups["head."], head_shapes, "head.")}
     if groups["vision.model."]:
-        params["vision"] = pol.vision.from_tensors(groups["vision.model."], prefixes=("vision.model.",))
+        params["vision"] = pol.vision_train.from_tensors(groups["vision.model."], prefixes=("vision.model.",))
     elif "vision." in omitted and cfg.vision_checkpoint:
-        params["vision"] = pol.vision.load(cfg.vision_checkpoint)
+        params["vision"] = pol.vision_train.load(cfg.vision_checkpoint)
     else:
         where = "omitted from the file (pass vision_checkpoint=<local dir>)" if "vision." in omitted else "missing"
         raise CheckpointError(f"vision.model.* weights are {where}")

@@ -10,7 +10,7 @@ from dem_jax.vision import build_vision
 from dem_jax.vision import convnext_pallas as kp
 
 
-@pytest.mark.parametrize("depthwise,downsample", [("pallas", "matmul"), ("taps", "matmul")])
+@pytest.mark.parametrize("depthwise,downsample", [("pallas", "matmul"), ("taps", "matmul"), ("mixed", "conv")])
 def test_convnext_impls_equal_grouped_conv(depthwise, downsample):
     """Same params, same outputs (float32) as the grouped-conv model, at two sizes and batch 3."""
     conv = build_vision("convnext_test", 64)
@@ -61,6 +61,9 @@ def test_pallas_policy_trains_with_the_xla_path():
 @pytest.mark.slow
 def test_pallas_policy_acts_like_the_conv_policy():
     pol = _pallas_policy()
+    r = np.random.default_rng(7)  # a random head: the zero-initialised one ignores the vision tokens
+    pol.params["head"] = jax.tree.map(lambda x: np.asarray(x) + 0.2 * r.normal(size=x.shape).astype(np.float32),
+                                      pol.params["head"])
     ref = Policy(PolicyConfig(**{**pol.config.to_dict(), "vision_depthwise": "conv", "vision_downsample": "conv"}),
                  pol.params, pol.normalizers, pol.language)
     rng = np.random.default_rng(1)
@@ -71,9 +74,12 @@ def test_pallas_policy_acts_like_the_conv_policy():
 
 
 def test_parse_variant():
-    assert parse_variant("taps") == dict(depthwise="taps", downsample="conv", packed=False, fast_head=True)
+    assert parse_variant("taps") == dict(depthwise="taps", downsample="conv", packed=False, fast_head=True,
+                                         fold=False)
     assert parse_variant("pallas+matmul+packed+generic") == dict(depthwise="pallas", downsample="matmul",
-                                                                 packed=True, fast_head=False)
+                                                                 packed=True, fast_head=False, fold=False)
+    assert parse_variant("mixed+packedsmall+fold") == dict(depthwise="mixed", downsample="conv", packed=32768,
+                                                           fast_head=True, fold=True)
     assert parse_variant("taps+packedsmall")["packed"] == 32768
     with pytest.raises(ValueError, match="unknown variant token"):
         parse_variant("taps+fast")

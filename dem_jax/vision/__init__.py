@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from dem_jax.checkpoints import hf
 from dem_jax.vision.convnext import (ConvNeXt, ConvNeXtConfig, convnext_config, convnext_rules,
                                      stage_stride)
+from dem_jax.vision.convnext_fold import fold_convnext
 from dem_jax.vision.preprocess import preprocess_images
 from dem_jax.vision.vit import DINOv3ViT, ViTConfig, vit_config, vit_rules
 
@@ -93,7 +94,8 @@ class VisionSpec:
 
 def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
                  out_stage: int | str = 3, config: ConvNeXtConfig | ViTConfig | None = None,
-                 depthwise: str = "conv", downsample: str = "conv", **overrides) -> VisionSpec:
+                 depthwise: str = "conv", downsample: str = "conv", folded: bool = False,
+                 **overrides) -> VisionSpec:
     """Build a vision encoder by name (:data:`NAMES`).
 
     Args:
@@ -103,7 +105,8 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
       config: explicit architecture (overrides the named size); ``overrides``: config fields.
       depthwise: ConvNeXt 7x7 depthwise-conv implementation (``convnext.DEPTHWISE_IMPLS``; same params;
         ``"pallas"`` is inference-only). downsample: ConvNeXt stem / downsample convs,
-        ``"conv"`` or ``"matmul"`` (same params).
+        ``"conv"`` or ``"matmul"`` (same params). folded: ConvNeXt blocks for params from
+        :func:`fold_convnext` (LN affine and gamma inside the matmuls; inference).
     """
     if name not in NAMES:
         raise ValueError(f"unknown vision encoder {name!r}; choose from {NAMES}")
@@ -117,7 +120,8 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
         module = DINOv3ViT(config, dtype=dtype)
         dim = config.hidden_size
     else:
-        module = ConvNeXt(config, out_stage=out_stage, dtype=dtype, depthwise=depthwise, downsample=downsample)
+        module = ConvNeXt(config, out_stage=out_stage, dtype=dtype, depthwise=depthwise, downsample=downsample,
+                          folded=folded)
         dim = config.hidden_sizes[-1 if out_stage == "final" else out_stage - 1]
     spec = VisionSpec(name, config, module, dim, image_size)
     spec.num_tokens()  # validates image_size against the stride
@@ -125,4 +129,4 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
 
 
 __all__ = ["NAMES", "VisionSpec", "build_vision", "ConvNeXt", "ConvNeXtConfig", "convnext_config",
-           "DINOv3ViT", "ViTConfig", "vit_config", "preprocess_images"]
+           "DINOv3ViT", "ViTConfig", "vit_config", "fold_convnext", "preprocess_images"]

@@ -88,9 +88,10 @@ def _ln(eps, dtype, name):
 
 
 #: "conv": grouped lax.conv; "taps": 49 fused shifted multiply-adds; "pallas": a Pallas (Triton) kernel,
-#: one program per (image, row, channel tile) (:mod:`dem_jax.vision.convnext_pallas`; inference only).
-#: Same params for all.
-DEPTHWISE_IMPLS = ("conv", "taps", "pallas")
+#: one program per (image, row, channel tile) (:mod:`dem_jax.vision.convnext_pallas`; inference only);
+#: "mixed": conv in stages 1-2, taps in stages 3-4 (H200 run D: a taps fusion took 54 / 30 / 11 us on
+#: the 64^2 / 32^2 / 16^2 maps of two 256-px images, its time growing with the map). Same params for all.
+DEPTHWISE_IMPLS = ("conv", "taps", "pallas", "mixed")
 #: "conv": the stem / downsample convs as lax.conv (cuDNN on GPU); "matmul": the same non-overlapping
 #: patches as one reshape + matmul (no library call splitting the program's CUDA graphs). Same params.
 DOWNSAMPLE_IMPLS = ("conv", "matmul")
@@ -151,7 +152,8 @@ class ConvNeXtBlock(nn.Module):
     """dwconv7x7 -> LN -> Linear(C,4C) -> GELU(erf) -> Linear(4C,C) -> x gamma -> + residual. NHWC.
 
     ``depthwise``: ``"conv"`` (grouped ``lax.conv``), ``"taps"`` or ``"pallas"`` (:class:`DepthwiseConv7`);
-    same params.
+    same params. ``folded``: the LN's scale / bias live in ``pointwise_conv1`` and gamma in
+    ``pointwise_conv2`` (params of :func:`dem_jax.vision.convnext_fold.fold_convnext`; inference only).
     """
 
     dim: int
@@ -159,6 +161,7 @@ class ConvNeXtBlock(nn.Module):
     gamma_init: float
     dtype: Any = jnp.float32
     depthwise: str = "conv"
+    folded: bool = False
 
     @nn.compact
     def __call__(self, x):
@@ -167,10 +170,16 @@ class ConvNeXtBlock(nn.Module):
         else:
             h = nn.Conv(self.dim, (7, 7), padding=((3, 3), (3, 3)), feature_group_count=self.dim,
                         dtype=self.dtype, name="depthwise_conv")(x)
-        h = _ln(self.eps, self.dtype, "layer_norm")(h)
+        if self.folded:
+            h = nn.LayerNorm(epsilon=self.eps, use_fast_variance=False, use_scale=False, use_bias=False,
+                             dtype=self.dtype, name="layer_norm")(h)
+        else:
+            h = _ln(self.eps, self.dtype, "layer_norm")(h)
         h = nn.Dense(4 * self.dim, dtype=self.dtype, name="pointwise_conv1")(h)
         h = nn.gelu(h, approximate=False)
         h = nn.Dense(self.dim, dtype=self.dtype, name="pointwise_conv2")(h)
+        if self.folded:
+            return x + h
         gamma = self.param("gamma", nn.initializers.constant(self.gamma_init), (self.dim,))
         return x + h * gamma.astype(h.dtype)
 
@@ -183,10 +192,12 @@ class ConvNeXtStage(nn.Module):
     dtype: Any = jnp.float32
     depthwise: str = "conv"
     downsample: str = "conv"
+    folded: bool = False
 
     @nn.compact
     def __call__(self, x):
         c = self.config
+        dw = ("conv" if self.index < 2 else "taps") if self.depthwise == "mixed" else self.depthwise
         dim, eps = c.hidden_sizes[self.index], c.layer_norm_eps
         k = 4 if self.index == 0 else 2
         if self.downsample == "matmul":
@@ -198,7 +209,7 @@ class ConvNeXtStage(nn.Module):
         else:
             x = conv(_ln(eps, self.dtype, "downsample_norm")(x))
         for j in range(c.depths[self.index]):
-            x = ConvNeXtBlock(dim, eps, c.layer_scale_init_value, self.dtype, self.depthwise,
+            x = ConvNeXtBlock(dim, eps, c.layer_scale_init_value, self.dtype, dw, self.folded,
                               name=f"layers_{j}")(x)
         return x
 
@@ -213,7 +224,8 @@ class ConvNeXt(nn.Module):
         final LN applied), as transformers does. dtype: compute dtype (params stay float32).
       depthwise: implementation of the blocks' 7x7 depthwise convs, one of :data:`DEPTHWISE_IMPLS` (the
         Pallas ones are inference-only: no gradients). downsample: stem / downsample convs, one of
-        :data:`DOWNSAMPLE_IMPLS`. Same params for every choice.
+        :data:`DOWNSAMPLE_IMPLS`. Same params for every choice. folded: blocks without LN affine and gamma,
+        for params from :func:`dem_jax.vision.convnext_fold.fold_convnext` (inference).
     ``__call__(x [B, H, W, 3] float in [0, 1]) -> tokens float32 [B, N, C]``.
     """
 
@@ -223,6 +235,7 @@ class ConvNeXt(nn.Module):
     dtype: Any = jnp.float32
     depthwise: str = "conv"
     downsample: str = "conv"
+    folded: bool = False
 
     @nn.compact
     def __call__(self, x):
@@ -244,7 +257,8 @@ class ConvNeXt(nn.Module):
         last = c.num_stages if run_all else self.out_stage
         maps = []
         for k in range(last):
-            h = ConvNeXtStage(k, c, self.dtype, self.depthwise, self.downsample, name=f"stages_{k}")(h)
+            h = ConvNeXtStage(k, c, self.dtype, self.depthwise, self.downsample, self.folded,
+                              name=f"stages_{k}")(h)
             maps.append(h)
         norm = None
         if run_all:

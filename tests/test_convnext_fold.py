@@ -1,0 +1,64 @@
+"""ConvNeXt blocks with LN affine and gamma folded into the matmuls (inference) against the plain network."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dem_jax.policy import Policy, PolicyConfig
+from dem_jax.vision import build_vision, fold_convnext
+
+
+def _params(spec, seed=1):
+    """Random params with every LN scale / bias and gamma far from their init (so a wrong fold shows)."""
+    rng = np.random.default_rng(seed)
+    p = spec.init(jax.random.PRNGKey(seed))
+    return jax.tree.map(lambda a: np.asarray(a) + 0.3 * rng.normal(size=a.shape).astype(np.float32), p)
+
+
+@pytest.mark.parametrize("depthwise", ["conv", "taps", "mixed"])
+def test_folded_network_computes_the_same_tokens(depthwise):
+    plain = build_vision("convnext_test", 64)
+    folded = build_vision("convnext_test", 64, depthwise=depthwise, folded=True)
+    params = _params(plain)
+    fp = fold_convnext(params)
+    assert jax.tree.structure(fp) == jax.tree.structure(folded.init(jax.random.PRNGKey(0)))
+    assert "gamma" not in fp["stages_2"]["layers_0"] and "layer_norm" not in fp["stages_2"]["layers_0"]
+    assert "scale" in fp["stages_1"]["downsample_norm"]  # only the blocks' norms fold
+    x = jnp.asarray(np.random.default_rng(2).uniform(size=(3, 64, 64, 3)), jnp.float32)
+    a = np.asarray(jax.jit(plain.module.apply)({"params": params}, x))
+    b = np.asarray(jax.jit(folded.module.apply)({"params": fp}, x))
+    assert np.abs(a).max() > 1.0
+    np.testing.assert_allclose(b, a, atol=2e-5 * np.abs(a).max())
+    # the folded params are not the plain ones applied to the folded module
+    c = np.asarray(jax.jit(folded.module.apply)({"params": {**fp, "stages_0": params["stages_0"]}}, x))
+    assert np.abs(c - a).max() > 1e-3 * np.abs(a).max()
+
+
+def test_fold_rejects_folded_or_foreign_params():
+    spec = build_vision("convnext_test", 32)
+    fp = fold_convnext(_params(spec))
+    with pytest.raises(ValueError, match="already folded"):
+        fold_convnext(fp)
+    with pytest.raises(ValueError, match="not ConvNeXt"):
+        fold_convnext({"embeddings": {}})
+
+
+def test_policy_vision_fold_acts_like_the_plain_policy_and_keeps_plain_params():
+    cfg = PolicyConfig(vision_encoder="convnext_test", image_size=32, head_dims=(32, 2, 4), chunk=4, proprio_dim=5,
+                       action_dim=3, language_kind="none", inference_dtype="float32", vision_fold=True,
+                       packed_weights=False)
+    pol = Policy.create(cfg, jax.random.key(0))
+    assert pol.vision.module.folded and not pol.vision_train.module.folded
+    assert "gamma" in pol.params["vision"]["stages_2"]["layers_0"]  # training / checkpoints see plain params
+    pol.params["vision"] = _params(pol.vision_train, seed=4)
+    rng = np.random.default_rng(7)  # a random head: the zero-initialised one ignores the vision tokens
+    pol.params["head"] = jax.tree.map(lambda x: np.asarray(x) + 0.2 * rng.normal(size=x.shape).astype(np.float32),
+                                      pol.params["head"])
+    ref = Policy(PolicyConfig(**{**cfg.to_dict(), "vision_fold": False}), pol.params, pol.normalizers, pol.language)
+    assert "gamma" not in pol.inference_params()["vision"]["stages_2"]["layers_0"]
+    rng = np.random.default_rng(1)
+    imgs, st = rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(2, 5)).astype(np.float32)
+    lang = (np.ones((1, 3, pol.lang_dim), np.float32), np.ones((1, 3), bool))
+    z0 = jax.random.normal(jax.random.key(3), (2, 4, 3))
+    a, b = np.asarray(pol.act(imgs, st, lang, z0=z0)), np.asarray(ref.act(imgs, st, lang, z0=z0))
+    np.testing.assert_allclose(a, b, atol=1e-4 * max(1.0, np.abs(b).max()))
