@@ -12,7 +12,7 @@
 #   train 2   batch 8/32/128 throughput (grouped-conv depthwise, packed) + a 2-step full-size train.py
 #             run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels 2  copy a wheel group only
-#   demos 4   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
+#   demos 3   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), all tasks in one program: x 100
 #             episodes, 2 x 256^2 cameras
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
@@ -24,6 +24,8 @@
 #   bg-eval 3    install the wheels, wait for the infer job, start eval in the background, wait for it
 #   bg-e2e 3     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
+# Budget: each refused start costs 90-180 s of the session's 30 min and a start ~1-6 min of held time; the
+# wheels + eval plan needs ~15 min after the start, so with less left run only the wheel-less steps (infer, train).
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
