@@ -138,7 +138,7 @@ class Policy:
         convnext = c.vision_encoder.startswith(("dinov3_convnext", "convnext"))
         dw = {"depthwise": c.vision_depthwise, "downsample": c.vision_downsample} if convnext else {}
         self.vision = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.inference_dtype), out_stage=stage,
-                                   **dw, **({"folded": True} if convnext and c.vision_fold else {}))
+                                   **dw, **({"folded": True} if c.vision_fold else {}))
         if convnext and c.vision_depthwise == "pallas":  # the Pallas kernel has no gradients
             dw["depthwise"] = "taps"
         self.vision_train = build_vision(c.vision_encoder, c.image_size, dtype=_dtype(c.train_vision_dtype),

@@ -41,6 +41,9 @@ def test_fold_rejects_folded_or_foreign_params():
         fold_convnext(fp)
     with pytest.raises(ValueError, match="not ConvNeXt"):
         fold_convnext({"embeddings": {}})
+    with pytest.raises(ValueError, match="ConvNeXt encoders only"):
+        Policy(PolicyConfig(vision_encoder="vit_test", image_size=32, head_dims=(32, 2, 4), language_kind="cached",
+                            language_dim=8, vision_fold=True), {})
 
 
 def test_policy_vision_fold_acts_like_the_plain_policy_and_keeps_plain_params():

@@ -116,6 +116,8 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
         config = vit_config(size) if vit else convnext_config(size)
     if overrides:
         config = dataclasses.replace(config, **overrides)
+    if vit and folded:
+        raise ValueError(f"folded applies to ConvNeXt encoders only, not {name!r}")
     if vit:
         module = DINOv3ViT(config, dtype=dtype)
         dim = config.hidden_size
