@@ -83,8 +83,9 @@ def stage_stride(stage: int) -> int:
     return 4 * 2 ** (stage - 1)
 
 
-def _ln(eps, dtype, name):
-    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=dtype, name=name)
+def _ln(eps, dtype, name, affine=True):
+    return nn.LayerNorm(epsilon=eps, use_fast_variance=False, use_scale=affine, use_bias=affine, dtype=dtype,
+                        name=name)
 
 
 #: "conv": grouped lax.conv; "taps": 49 fused shifted multiply-adds; "pallas": a Pallas (Triton) kernel,
@@ -170,11 +171,7 @@ class ConvNeXtBlock(nn.Module):
         else:
             h = nn.Conv(self.dim, (7, 7), padding=((3, 3), (3, 3)), feature_group_count=self.dim,
                         dtype=self.dtype, name="depthwise_conv")(x)
-        if self.folded:
-            h = nn.LayerNorm(epsilon=self.eps, use_fast_variance=False, use_scale=False, use_bias=False,
-                             dtype=self.dtype, name="layer_norm")(h)
-        else:
-            h = _ln(self.eps, self.dtype, "layer_norm")(h)
+        h = _ln(self.eps, self.dtype, "layer_norm", affine=not self.folded)(h)  # folded: affine in conv1
         h = nn.Dense(4 * self.dim, dtype=self.dtype, name="pointwise_conv1")(h)
         h = nn.gelu(h, approximate=False)
         h = nn.Dense(self.dim, dtype=self.dtype, name="pointwise_conv2")(h)
