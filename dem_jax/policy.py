@@ -19,11 +19,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax.heads import MeanFlowConfig, TokenTransformer, head_apply_fn, init_head, make_head
-from dem_jax.heads.meanflow import meanflow_loss, sample, sample_times
-from dem_jax.heads.transformer import context_kv, inference_constants
+from dem_jax import inference_weights
+from dem_jax.heads.meanflow import meanflow_loss, sample
+from dem_jax.heads.transformer import context_kv
 from dem_jax.normalization import ChainedNormalizer, Normalizer, fit_chain
-from dem_jax.packing import pack, unpack
-from dem_jax.vision import build_vision, fold_convnext, preprocess_images
+from dem_jax.packing import unpack
+from dem_jax.vision import build_vision, preprocess_images
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 #: fields of the reference ``DEMConfig`` (written to dem-v1 checkpoints).
@@ -214,44 +215,25 @@ class Policy:
                              fit_chain(states, *(state_q or (None, None))))
 
     def inference_params(self) -> dict:
-        """Vision + head params cast once to ``inference_dtype`` (recomputed when ``params`` is replaced).
-
-        Casting at load instead of inside the jitted call removes one convert kernel per weight and
-        half the weight bytes read per call; the numbers are unchanged (flax casts to the compute
-        dtype anyway). With ``config.fast_head`` it also holds ``head_fast`` (see
-        :func:`dem_jax.heads.transformer.inference_constants`): the AdaLN modulations of the sampler's
-        fixed (r, t) steps and the blocks' K|V kernels side by side. Replace ``params`` or its top-level
-        entries to update weights; leaves mutated in place deeper in the tree are not seen.
-        """
+        """``params`` prepared for inference by :func:`dem_jax.inference_weights.prepare` (cast to
+        ``inference_dtype``, folded with ``vision_fold``, ``head_fast`` constants with ``fast_head``), cached
+        until ``params`` is replaced. Replace ``params`` or its top-level entries to update weights; leaves
+        mutated in place deeper in the tree are not seen."""
         key = (id(self.params),) + tuple(id(v) for v in self.params.values())
         if self._infer_cache is None or self._infer_cache[0] != key:
-            dt = _dtype(self.config.inference_dtype)
-            def to(tree, d):
-                return jax.tree.map(lambda x: x.astype(d) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
-            fold = getattr(self.vision.module, "folded", False) and "vision" in self.params  # config.vision_fold
-            src = {**self.params, "vision": fold_convnext(self.params["vision"])} if fold else self.params
-            cast = {k: to(v, dt) for k, v in src.items() if k in ("vision", "head")}
-            if self.config.fast_head and "head" in self.params:
-                cast["head_fast"] = inference_constants(self.head, self.params["head"],
-                                                        sample_times(self.config.nfe), dt)
-            if self.config.language_per_step and self.language is not None:
-                # language weights in the encoder's own compute dtype (cast once, not per call)
-                ldt = getattr(self.language.module, "dtype", None) or jnp.float32
-                cast["language"] = to(self.params.get("language", self.language.params), ldt)
-            self._infer_cache = (key, {**self.params, **cast})
+            self._infer_cache = (key, inference_weights.prepare(self.params, self.config, self.vision.module,
+                                                                self.head, self.language))
         return self._infer_cache[1]
 
     def call_params(self) -> dict:
         """What ``act`` passes to the jitted function: :meth:`inference_params`, or with ``config.packed_weights``
-        its vision / head / head_fast (and, per-step, language) weights packed into one buffer per dtype
-        (:mod:`dem_jax.packing`; unpacked inside the program, same numbers)."""
+        its per-call weights packed into one buffer per dtype (:func:`dem_jax.inference_weights.pack_call`;
+        unpacked inside the program, same numbers)."""
         ip = self.inference_params()
         if not self.config.packed_weights:
             return ip
         if self._packed is None or self._packed[0] is not ip:
-            names = ("vision", "head", "head_fast") + (("language",) if self.config.language_per_step else ())
-            sub = {k: ip[k] for k in names if k in ip}
-            bufs, layout = pack(sub, self.config.packed_max_elems)
+            bufs, layout = inference_weights.pack_call(ip, self.config)
             if self._packed is not None and self._packed[2] != layout:
                 self._act_jit = jax.jit(self._act_impl, static_argnames=("nfe",))  # a new tree: retrace
             self._packed = (ip, {"packed": bufs}, layout)
