@@ -51,7 +51,7 @@ case "$step" in
   infer)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
     run timeout 420 python -m dem_jax.bench latency --config full --rows cached --json "$OUT/lat_cached.json" \
-      --variants "${VARIANTS:-taps+packed,taps+packedsmall,taps+packed+fold,taps+packedsmall+fold,mixed+packedsmall+fold}"
+      --variants "${VARIANTS:-taps+packed,taps+packedsmall,taps+packedsmall+fold,mixed+packedsmall+fold,pallas+packedsmall+fold,taps+packed+fold}"
     best=$(python - "$OUT/lat_cached.json" <<'PY'
 import json, sys
 rows = [r for r in json.load(open(sys.argv[1]))["rows"] if "error" not in r]
