@@ -59,6 +59,10 @@ print(min(rows, key=lambda r: r["median_ms"])["variant"] if rows else "taps+pack
 PY
 )
     echo "$best" > /root/work/best.txt; say "fastest cached variant: $best"
+    # packed weights cost ~100 device copies per call (a cuBLAS operand sliced out of the buffer is copied
+    # first, run D's profile): XLA's dynamic-slice fusion lets the library call read the slice in place
+    XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_dynamic_slice_fusion=true" run timeout 150 python -m dem_jax.bench \
+      latency --config full --rows cached --json "$OUT/lat_cached_dsf.json" --variants "$(echo taps+packed,$best | tr , "\n" | sort -u | paste -sd,)"
     [ -n "$QUICK" ] && exit 0  # QUICK=1: the cached A/B only
     run timeout 110 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
       --variants "$best"
