@@ -19,7 +19,8 @@
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
 # Background form (a job started with setsid outlives its call while the machine stays warm, so the
 # wheel transfers overlap the inference A/B):
-#   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background
+#   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background (QUICK= bg-infer: all of
+#                infer; with a short budget: 'QUICK= bash benchmarks/gpu_run.sh bg-infer; bash benchmarks/gpu_run.sh poll infer')
 #   wheels 2
 #   bg-eval 3    install the wheels, wait for the infer job, start eval in the background, wait for it
 #   bg-e2e 3     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
@@ -76,7 +77,7 @@ PY
     cp /root/ck/metrics.jsonl "$OUT/ck_metrics.jsonl" ;;
   wheels) ls /root/whl | tee -a "$OUT/log.txt" ;;
   bg-infer)
-    copy_repo && QUICK=1 VARIANTS=$VARIANTS bg infer infer ;;
+    copy_repo && QUICK=${QUICK-1} VARIANTS=$VARIANTS bg infer infer ;;  # QUICK= (empty): the full infer step
   bg-eval)
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
     copy_repo && bg eval eval; poll eval $((${DEADLINE:-570} - SECONDS)) ;;
