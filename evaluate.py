@@ -39,6 +39,9 @@ def parse_args(argv=None):
     p.add_argument("--one-program", action="store_true",
                    help="every task in one mixed batch and one compiled program (--num-envs worlds per task; "
                         "one compile instead of one per task; other layouts from the same seed range)")
+    p.add_argument("--compute-dtype", choices=("bfloat16", "float32"), default=None,
+                   help="vision + head compute dtype of --checkpoint / --random-init, their weights cast to it "
+                        "once (default: the config's model.vision_dtype / model.head_dtype)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--num-envs", type=int, default=256, help="parallel worlds per batch")
     p.add_argument("--resolution", type=int, default=256, help="camera resolution S (S x S px)")
@@ -62,13 +65,16 @@ def main(argv=None) -> int:
 
     if args.set and not args.random_init:
         sys.exit("evaluate.py: --set applies to --random-init only")
+    if args.compute_dtype and args.policy:
+        sys.exit("evaluate.py: --compute-dtype applies to --checkpoint / --random-init only")
     if args.checkpoint:
-        policy = load_policy(args.checkpoint, args.step)
+        policy = load_policy(args.checkpoint, args.step, compute_dtype=args.compute_dtype)
         out = Path(args.out or Path(args.checkpoint) / "eval")
     elif args.random_init:
         from dem_jax.evaluation.checkpoint import random_init_policy
         try:
-            policy = random_init_policy(args.random_init, args.set, seed=args.seed)[0]
+            policy = random_init_policy(args.random_init, args.set, seed=args.seed,
+                                        compute_dtype=args.compute_dtype)[0]
         except (ValueError, KeyError, FileNotFoundError) as e:
             sys.exit(f"evaluate.py: --random-init {args.random_init}: {e}")
         out = Path(args.out or "runs/eval_random_init")

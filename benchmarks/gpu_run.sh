@@ -105,7 +105,7 @@ PY
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
-    run timeout 580 python evaluate.py $src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --one-program --out /root/ev
+    run timeout 580 python evaluate.py $src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --one-program --compute-dtype bfloat16 --out /root/ev
     cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null ;;
   sim)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16

@@ -103,6 +103,7 @@ def get_config(arg=None):
     c.eval.episodes_per_task = 10   # closed-loop episodes per task
     c.eval.num_worlds = 16          # parallel MJX worlds during evaluation (per task with one_program)
     c.eval.one_program = False      # all tasks in one mixed batch: one compile instead of one per task
+    c.eval.compute_dtype = ""       # "" = model.vision_dtype / head_dtype; "bfloat16": both, weights cast once
 
     if arg in (None, ""):
         return c

@@ -76,3 +76,43 @@ def test_training_evaluator_takes_params_per_call(run):
     assert m["success/OpenDrawer"] == 1.0 and ev.num_compiled == 1
     assert [r._compiled for r in ev.cache.rollouts.values()] == compiled
     assert [s for s, _ in ev.history] == [1, 2]
+
+
+def test_compute_dtype_casts_vision_and_head_once_per_evaluation(run):
+    import dataclasses
+
+    from dem_jax.evaluation import evaluate
+
+    _, model, workdir = run
+    pol32 = load_policy(workdir)
+    pol16 = load_policy(workdir, compute_dtype="bfloat16")
+    with pytest.raises(ValueError, match="compute_dtype"):
+        load_policy(workdir, compute_dtype="float16")
+    assert pol32.prepare is None and pol32.program_params() is pol32.params
+    p16 = pol16.program_params()
+    for k in ("vision", "head"):
+        assert {x.dtype for x in jax.tree.leaves(p16[k])} == {jnp.dtype(jnp.bfloat16)}
+        assert {x.dtype for x in jax.tree.leaves(pol16.params[k])} == {jnp.dtype(jnp.float32)}  # not in place
+    # A head that reads its inputs (the trained-from-zero output layer would return the noise in any dtype).
+    leaves, tdef = jax.tree.flatten(model.params["head"])
+    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+    head = tdef.unflatten([x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    params = {**model.params, "head": head}
+    env = CounterEnv([1e9, 1e9], horizon=3)
+    state = env.reset(jax.random.PRNGKey(0))
+    lang = pol16.encode(["Open the drawer.", "Pull the drawer open."])
+    a32 = np.asarray(jax.jit(pol32.act)(params, state, lang, jax.random.PRNGKey(1)))
+    a16 = np.asarray(jax.jit(pol16.act)(pol16.program_params(params), state, lang, jax.random.PRNGKey(1)))
+    z32, z16 = (a32 - ACTION_MEAN) / ACTION_STD, (a16 - ACTION_MEAN) / ACTION_STD
+    assert not np.array_equal(z32, z16)  # the bf16 path ran
+    assert np.abs(z32 - z16).max() < 0.05 * np.abs(z32).max() + 0.05
+    # evaluate() prepares once per call (not per batch) and the program gets the prepared weights.
+    seen = []
+
+    def spy(p):
+        seen.append(p)
+        return pol16.prepare(p)
+    ro_env = CounterEnv([1e9, 1e9], horizon=2)
+    res = evaluate(dataclasses.replace(pol16, prepare=spy), tasks=[TASK], episodes=4, num_envs=2,
+                   resolution=ro_env.resolution, params=params, cache=_cache_with(ro_env), log=None)
+    assert res["tasks"][TASK]["batches"] == 2 and len(seen) == 1 and seen[0] is params

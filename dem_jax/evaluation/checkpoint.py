@@ -65,11 +65,15 @@ def _language(model: Mapping, task_names):
 
 
 def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "dem",
-                       task_names=None, finetuned_language: bool | None = None) -> PolicyFn:
+                       task_names=None, finetuned_language: bool | None = None,
+                       compute_dtype: str | None = None) -> PolicyFn:
     """PolicyFn for a training ``config`` (ConfigDict or its JSON dict), ``norm_stats`` (``{"state",
     "action"}: {"mean", "std"}``) and ``params`` (``{"vision", "head", ["language"]}``; None when the
     caller passes params at every call, e.g. the training hook). ``finetuned_language`` (default: whether
-    ``params`` has a ``"language"`` entry) selects in-program language on token ids."""
+    ``params`` has a ``"language"`` entry) selects in-program language on token ids. ``compute_dtype``
+    (``"bfloat16"`` | ``"float32"``; default: the config's ``model.vision_dtype`` / ``model.head_dtype``):
+    vision and head compute in it, and their weights are cast to it once per evaluation
+    (``PolicyFn.prepare``) instead of per call inside the program."""
     from dem_jax.heads import TokenTransformer, head_apply_fn
     from dem_jax.normalization import Normalizer
     from dem_jax.training.model import head_dims
@@ -80,7 +84,9 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
     for key in ("state", "action"):
         if key not in norm_stats or not {"mean", "std"} <= set(norm_stats[key]):
             raise ValueError(f"norm_stats lack {key!r} mean/std (have {sorted(norm_stats)})")
-    dtype = _DTYPES[m.get("vision_dtype", "float32")]
+    if compute_dtype is not None and compute_dtype not in _DTYPES:
+        raise ValueError(f"compute_dtype must be one of {sorted(_DTYPES)}, got {compute_dtype!r}")
+    dtype = _DTYPES[compute_dtype or m.get("vision_dtype", "float32")]
     image_size = int(d.get("image_size", 256))
     vision = build_vision(m.get("vision", "dinov3_convnext_base"), image_size, dtype=dtype,
                           out_stage=m.get("vision_out_stage", 3))
@@ -89,7 +95,7 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
     chunk, adim = int(d.get("chunk", 16)), int(d.get("action_dim", 12))
     head = TokenTransformer(vis_dim=vision.dim, lang_dim=enc.dim, proprio_dim=int(d.get("state_dim", 16)),
                             action_dim=adim, chunk=chunk, dim=dim, depth=depth, heads=heads,
-                            dtype=_DTYPES[m.get("head_dtype", "float32")])
+                            dtype=_DTYPES[compute_dtype or m.get("head_dtype", "float32")])
     apply_head = head_apply_fn(head)
     state_norm = Normalizer.from_mean_std(norm_stats["state"]["mean"], norm_stats["state"]["std"])
     action_norm = Normalizer.from_mean_std(norm_stats["action"]["mean"], norm_stats["action"]["std"])
@@ -122,9 +128,15 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
         tokens, mask = enc.encode(texts)
         return {"tokens": jnp.asarray(tokens, jnp.float32), "mask": jnp.asarray(mask, bool)}
 
+    prepare = None
+    if compute_dtype is not None:
+        from dem_jax.inference_weights import cast_floating
+
+        def prepare(p):  # vision + head weights in the compute dtype (language stays as trained)
+            return {k: cast_floating(v, dtype) if k in ("vision", "head") else v for k, v in p.items()}
     replan = int(m.get("replan_every", max(1, chunk // 2)))
     return PolicyFn(name, chunk, act, params, encode, needs_images=True,
-                    default_replan=min(max(replan, 1), chunk))
+                    default_replan=min(max(replan, 1), chunk), prepare=prepare)
 
 
 class _Attr:
@@ -138,15 +150,19 @@ class _Attr:
         return self._d.get(k, defaults.get(k))
 
 
-def load_policy(path: str | Path, step: int | None = None, name: str | None = None) -> PolicyFn:
-    """PolicyFn from ``<workdir>`` or ``<workdir>/checkpoints`` (latest step unless ``step``); params only."""
+def load_policy(path: str | Path, step: int | None = None, name: str | None = None,
+                compute_dtype: str | None = None) -> PolicyFn:
+    """PolicyFn from ``<workdir>`` or ``<workdir>/checkpoints`` (latest step unless ``step``); params only.
+    ``compute_dtype``: see :func:`policy_from_config`."""
     from dem_jax.training.checkpointing import restore_params
     params, norm_stats, config = restore_params(path, step)
     params = jax.tree.map(jnp.asarray, params)
-    return policy_from_config(config, norm_stats, params, name=name or Path(path).name)
+    return policy_from_config(config, norm_stats, params, name=name or Path(path).name,
+                              compute_dtype=compute_dtype)
 
 
-def random_init_policy(config_spec: str, overrides=(), seed: int = 0, name: str | None = None):
+def random_init_policy(config_spec: str, overrides=(), seed: int = 0, name: str | None = None,
+                       compute_dtype: str | None = None):
     """(PolicyFn, TrainModel) of training config ``config_spec`` (``"dem.py:synthetic"``) + ``key=value``
     ``overrides`` with random weights (``build_train_model``'s init) and unit normalisation stats (state
     16-D, action 12-D at std 0.3). Its actions are those of an untrained network: use it for timing."""
@@ -158,5 +174,5 @@ def random_init_policy(config_spec: str, overrides=(), seed: int = 0, name: str 
              "action": {"mean": [0.0] * int(d.action_dim), "std": [0.3] * int(d.action_dim)}}
     model = build_train_model(config, stats, ["open the drawer"], jax.random.PRNGKey(seed))
     pol = policy_from_config(config_to_json_dict(config), model.norm_stats, model.params,
-                             name=name or f"{config_spec} (random init)")
+                             name=name or f"{config_spec} (random init)", compute_dtype=compute_dtype)
     return pol, model

@@ -86,7 +86,8 @@ def make_training_evaluator(eval_config, config=None, norm_stats=None, task_name
     ``eval_config`` keys: ``episodes_per_task``, ``num_worlds``, optional ``tasks`` (default: the run's
     ``data.tasks``, else every implemented task), ``resolution`` (default ``data.image_size``),
     ``max_steps``, ``replan`` (default ``model.replan_every``), ``seed``, ``video_dir``, ``video_episodes``,
-    ``one_program`` (all tasks in one compiled program).
+    ``one_program`` (all tasks in one compiled program), ``compute_dtype`` (vision + head compute dtype of the
+    evaluation; "" / absent: the model's).
     """
     if config is None or norm_stats is None:
         raise ValueError("make_training_evaluator needs the full training config and the model's norm_stats "
@@ -97,7 +98,8 @@ def make_training_evaluator(eval_config, config=None, norm_stats=None, task_name
     ev = plain_config(eval_config) if eval_config is not None else {}
     policy = policy_from_config(cfg, norm_stats, params=None, name="train", task_names=task_names,
                                 finetuned_language=not cfg["model"].get("freeze_language", True)
-                                and cfg["model"].get("language") in ("minilm", "neobert", "bert"))
+                                and cfg["model"].get("language") in ("minilm", "neobert", "bert"),
+                                compute_dtype=ev.get("compute_dtype") or None)
     tasks = ev.get("tasks") or list(cfg.get("data", {}).get("tasks") or ()) or "all"
     return Evaluator(policy, tasks=tasks, episodes=int(ev.get("episodes_per_task", 10)),
                      num_envs=int(ev.get("num_worlds", 16)),

@@ -34,6 +34,9 @@ class PolicyFn:
       encode: ``encode(texts: list[str]) -> dict of arrays [N, ...]`` or None (no language input).
       needs_images: False for privileged policies (the rollout then renders only for videos).
       default_replan: actions executed per call when the caller does not say (<= chunk).
+      prepare: ``prepare(params) -> params`` applied once per evaluation before the params enter the compiled
+        program (e.g. the cast to the compute dtype of :func:`dem_jax.evaluation.checkpoint.policy_from_config`),
+        or None. ``act`` receives the prepared params.
     """
     name: str
     chunk: int
@@ -42,6 +45,12 @@ class PolicyFn:
     encode: Callable[[Sequence[str]], dict] | None = None
     needs_images: bool = True
     default_replan: int | None = None
+    prepare: Callable[[Any], Any] | None = None
+
+    def program_params(self, params: Any = None) -> Any:
+        """What the compiled rollout receives: ``params`` (default :attr:`params`) through :attr:`prepare`."""
+        p = self.params if params is None else params
+        return self.prepare(p) if self.prepare is not None and p is not None else p
 
     def replan_steps(self, replan: int | None) -> int:
         """Validated number of actions executed per policy call (1 for single-action policies)."""

@@ -142,13 +142,20 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                                 params, video_dir, k_video, time_policy, cache, render, label, log, videos)
         todo = []
 
+    cast: dict = {}  # prepared params (PolicyFn.prepare) per policy object, made once per evaluation
+
+    def prepared(pol):
+        if id(pol) not in cast:
+            cast[id(pol)] = pol.program_params(params)
+        return cast[id(pol)]
+
     def setup(task):
         env_key = (task, n, resolution, seed_offset, render)
         env = cache.env(*env_key)
         pol = cache.policy(policy, env_key, env)
         ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video,
                            time_policy=time_policy)
-        return env, pol, (pol.params if params is None else params), ro
+        return env, pol, prepared(pol), ro
 
     def batch_inputs(env, pol, task, b):
         # Batch b: reset key PRNGKey(seed + 2b), rollout key PRNGKey(seed + 2b + 1). Batch 0 thus has the
@@ -247,7 +254,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     pol = cache.policy(policy, env_key, env)
     ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video * t_n,
                        time_policy=time_policy)
-    p = pol.params if params is None else params
+    p = pol.program_params(params)
     res = {t: {"succ": [], "length": [], "seeds": [], "texts": []} for t in names}
     lat, wall, steps, compile_s = [], 0.0, 0, 0.0
     for b in range(math.ceil(episodes / n)):
