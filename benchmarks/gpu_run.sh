@@ -40,11 +40,13 @@ bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, 
 copy_repo() {  # this call's checkout (without the wheels) -> /root/repo, where background jobs run
   rm -rf /root/repo && mkdir -p /root/repo && cp -r $(ls -A | grep -v '^.whl$') /root/repo/
 }
-poll() {  # poll NAME SECONDS: wait for job NAME, then copy its outputs to $OUT
-  for ((i = 0; i < $2; i += 5)); do [ -e /root/work/"$1".done ] && break; sleep 5
-    ((i % 30 == 0)) && tail -c 20000 /root/work/"$1".log > "$OUT/$1.log"; done  # what a cut-off call still brings back
+copy_out() {  # copy_out NAME: job NAME's log and output files (so far) -> $OUT
   for f in /root/work/"$1"/*; do [ -e "$f" ] && cp "$f" "$OUT/$([ "${f##*/}" = log.txt ] && echo "$1_log.txt" || echo "${f##*/}")"; done
   tail -c 20000 /root/work/"$1".log > "$OUT/$1.log"
+}
+poll() {  # poll NAME SECONDS: wait for job NAME, copying its outputs to $OUT every 30 s (a cut-off call keeps them)
+  for ((i = 0; i < $2; i += 5)); do [ -e /root/work/"$1".done ] && break; sleep 5; ((i % 30 == 0)) && copy_out "$1"; done
+  copy_out "$1"
   if [ -e /root/work/"$1".done ]; then say "$1 done: $(cat /root/work/"$1".done)"; else say "$1 still running"; fi
 }
 [[ "$group" =~ ^[0-9]+$ ]] && cp .whl/g"$group"/* /root/whl/
