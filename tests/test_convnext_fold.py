@@ -65,3 +65,31 @@ def test_policy_vision_fold_acts_like_the_plain_policy_and_keeps_plain_params():
     z0 = jax.random.normal(jax.random.key(3), (2, 4, 3))
     a, b = np.asarray(pol.act(imgs, st, lang, z0=z0)), np.asarray(ref.act(imgs, st, lang, z0=z0))
     np.testing.assert_allclose(a, b, atol=1e-4 * max(1.0, np.abs(b).max()))
+
+
+def test_from_policy_prepares_the_folded_inference_weights():
+    """The rollout's PolicyFn of a vision_fold policy gives Policy.act's actions (the folded module would
+    otherwise get the plain params)."""
+    from types import SimpleNamespace
+
+    from dem_jax.evaluation import from_policy
+    cfg = PolicyConfig(vision_encoder="convnext_test", image_size=32, head_dims=(32, 2, 4), chunk=4, proprio_dim=5,
+                       action_dim=3, language_kind="none", inference_dtype="float32", vision_fold=True)
+    pol = Policy.create(cfg, jax.random.key(0))
+    pol.params["vision"] = _params(pol.vision_train, seed=4)
+    rng = np.random.default_rng(7)
+    pol.params["head"] = jax.tree.map(lambda x: np.asarray(x) + 0.2 * rng.normal(size=x.shape).astype(np.float32),
+                                      pol.params["head"])
+    fn = from_policy(pol, replan=2)
+    prepared, norms = fn.program_params()
+    assert "gamma" not in prepared["vision"]["stages_2"]["layers_0"] and "head_fast" in prepared
+    assert "gamma" in fn.params[0]["vision"]["stages_2"]["layers_0"]  # the plain params are left as they are
+    imgs, st = rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(2, 5)).astype(np.float32)
+    obs = {"images": jnp.asarray(imgs), "state": jnp.asarray(st)}
+    lang = fn.encode(["open the drawer"] * 2)
+    key = jax.random.key(5)
+    act = jax.jit(lambda p, o, la, k: fn.act(p, SimpleNamespace(obs=o), la, k))
+    a = np.asarray(act((prepared, norms), obs, lang, key))
+    b = np.asarray(pol.act(imgs, st, "open the drawer", rng=key))
+    assert np.abs(b).max() > 0.1
+    np.testing.assert_allclose(a, b, atol=1e-5 * max(1.0, np.abs(b).max()))

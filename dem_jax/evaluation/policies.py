@@ -87,7 +87,9 @@ def from_policy(policy, name: str = "policy", replan: int | None = None) -> Poli
     """Wrap a :class:`dem_jax.policy.Policy` (frozen, cached language): params = ``(params, normalizers)``.
 
     The wrapped ``act`` calls the policy's pure inference function (vision + head sampling + unnormalise)
-    with the params as arguments, so it compiles into the rollout program.
+    with the params as arguments, so it compiles into the rollout program. Its ``prepare`` makes the weights
+    of :meth:`Policy.inference_params` from them (cast to ``inference_dtype``, folded with ``vision_fold``,
+    ``head_fast`` constants) once per evaluation, so the actions are those of ``Policy.act``.
     """
     if policy.language is None:
         raise ValueError("from_policy needs a Policy with a language encoder (language_kind != 'cached')")
@@ -104,5 +106,10 @@ def from_policy(policy, name: str = "policy", replan: int | None = None) -> Poli
         tokens, mask = policy.language.encode(list(texts))
         return {"tokens": jnp.asarray(tokens, jnp.float32), "mask": jnp.asarray(mask, bool)}
 
+    def prepare(params):
+        from dem_jax import inference_weights
+        p, norms = params
+        return inference_weights.prepare(p, policy.config, policy.vision.module, policy.head), norms
+
     return PolicyFn(name, policy.config.chunk, act, (policy.params, policy.normalizers), encode,
-                    needs_images=True, default_replan=replan)
+                    needs_images=True, default_replan=replan, prepare=prepare)
