@@ -25,7 +25,15 @@ from dem_jax.heads.transformer import inference_constants
 from dem_jax.packing import pack
 from dem_jax.vision import fold_convnext
 
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+#: compute-dtype names of the configs (``PolicyConfig.inference_dtype``, ``evaluate.py --compute-dtype``)
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def dtype(name: str):
+    """``"float32"`` | ``"bfloat16"`` -> the jnp dtype; a clear ``ValueError`` for another name."""
+    if name in DTYPES:
+        return DTYPES[name]
+    raise ValueError(f"unknown dtype {name!r}; expected one of {sorted(DTYPES)}")
 
 
 def cast_floating(tree: Any, dtype) -> Any:
@@ -36,7 +44,7 @@ def cast_floating(tree: Any, dtype) -> Any:
 def prepare(params: dict, config, vision_module, head, language=None) -> dict:
     """``params {"vision", "head", ["language"]}`` -> the same dict plus the prepared entries (see the module
     docstring). ``config`` is a :class:`dem_jax.policy.PolicyConfig`; ``head`` the float32 head module."""
-    dt = _DTYPES[config.inference_dtype]
+    dt = dtype(config.inference_dtype)
     fold = getattr(vision_module, "folded", False) and "vision" in params
     src = {**params, "vision": fold_convnext(params["vision"])} if fold else params
     out = {k: cast_floating(v, dt) for k, v in src.items() if k in ("vision", "head")}

@@ -18,15 +18,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax.heads import MeanFlowConfig, TokenTransformer, head_apply_fn, init_head, make_head
 from dem_jax import inference_weights
+from dem_jax.heads import MeanFlowConfig, TokenTransformer, head_apply_fn, init_head, make_head
+from dem_jax.inference_weights import dtype as _dtype
 from dem_jax.heads.meanflow import meanflow_loss, sample
 from dem_jax.heads.transformer import context_kv
 from dem_jax.normalization import ChainedNormalizer, Normalizer, fit_chain
 from dem_jax.packing import unpack
 from dem_jax.vision import build_vision, preprocess_images
 
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 #: fields of the reference ``DEMConfig`` (written to dem-v1 checkpoints).
 DEM_FIELDS = ("vision_encoder", "vision_model_name", "vision_feature_stage", "vision_pretrained",
               "freeze_vision", "image_size", "num_cameras", "language_model", "language_backend",
@@ -99,12 +99,6 @@ class PolicyConfig:
         if self.language_kind is not None:
             return self.language_kind
         return {"neobert": "neobert", "hf": "bert"}.get(self.language_backend, self.language_backend)
-
-
-def _dtype(name: str):
-    if name in _DTYPES:
-        return _DTYPES[name]
-    raise ValueError(f"unknown dtype {name!r}; expected one of {sorted(_DTYPES)}")
 
 
 def build_language(config: PolicyConfig):

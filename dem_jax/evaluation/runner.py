@@ -136,18 +136,13 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     label = policy.name if isinstance(policy, PolicyFn) else policy
     per_task, videos, t_all = {}, [], time.perf_counter()
 
+    # the params every compiled program gets: through PolicyFn.prepare once per evaluation
+    prepared = policy.program_params(params) if isinstance(policy, PolicyFn) else params
     todo = names  # tasks evaluated one program each
     if one_program and len(names) > 1:
         per_task = _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset,
-                                params, video_dir, k_video, time_policy, cache, render, label, log, videos)
+                                prepared, video_dir, k_video, time_policy, cache, render, label, log, videos)
         todo = []
-
-    cast: dict = {}  # prepared params (PolicyFn.prepare) per policy object, made once per evaluation
-
-    def prepared(pol):
-        if id(pol) not in cast:
-            cast[id(pol)] = pol.program_params(params)
-        return cast[id(pol)]
 
     def setup(task):
         env_key = (task, n, resolution, seed_offset, render)
@@ -155,7 +150,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         pol = cache.policy(policy, env_key, env)
         ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video,
                            time_policy=time_policy)
-        return env, pol, prepared(pol), ro
+        return env, pol, pol.params if prepared is None else prepared, ro
 
     def batch_inputs(env, pol, task, b):
         # Batch b: reset key PRNGKey(seed + 2b), rollout key PRNGKey(seed + 2b + 1). Batch 0 thus has the
@@ -254,7 +249,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     pol = cache.policy(policy, env_key, env)
     ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video * t_n,
                        time_policy=time_policy)
-    p = pol.program_params(params)
+    p = pol.params if params is None else params
     res = {t: {"succ": [], "length": [], "seeds": [], "texts": []} for t in names}
     lat, wall, steps, compile_s = [], 0.0, 0, 0.0
     for b in range(math.ceil(episodes / n)):
