@@ -2,17 +2,16 @@
 # One lent-GPU session of docs/performance.md, as consecutive device calls (a machine goes back after ~30 s idle).
 # Prepare here first:
 #   ../shared/tools/device-wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh ml-collections av
-#   (then repack into .whl/g1..g3 of <= 57 MB each: each call carries the repo + one group + .gpu; warp as
-#   warp_lite.zip = its wheel without bin/warp.so and bin/warp-clang.so, plus those two as .so.xz (xz -9e),
-#   split into .partNN files where one is larger than a group)
+#   python benchmarks/pack_wheels.py   # -> .whl/p1, .whl/p2: one xz tar of the installed packages without the
+#                                      #    files the device never reads, in two <= 60 MB groups
 #   python benchmarks/device_assets.py
-# Device calls (carry [".whl/gN", ".gpu"]):   bash benchmarks/gpu_run.sh STEP N
+# Device calls (carry [".whl/pN", ".gpu"]; N = the wheel group this call brings):   bash benchmarks/gpu_run.sh STEP N
 #   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
 #             its profile + compiled HLO (QUICK=1: the cached A/B only); no mujoco needed
-#   train 2   batch 8/32/128 throughput (grouped-conv depthwise, packed) + a 2-step full-size train.py
-#             run -> /root/ck (the checkpoint the evaluation step loads)
-#   wheels 2  copy a wheel group only
-#   demos 3   install all wheels, then demonstrations of every task at 256^2 (resumable: run it again)
+#   train 2   (all groups copied) batch 8/32/128 throughput (conv depthwise, packed) + a 2-step full-size
+#             train.py run -> /root/ck (the checkpoint the evaluation step loads)
+#   wheels N  copy a wheel group only
+#   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), all tasks in one program: x 100
 #             episodes, 2 x 256^2 cameras
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
@@ -21,12 +20,11 @@
 # wheel transfers overlap the inference A/B):
 #   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background (QUICK= bg-infer: all of
 #                infer; with a short budget: 'QUICK= bash benchmarks/gpu_run.sh bg-infer; bash benchmarks/gpu_run.sh poll infer')
-#   wheels 2
-#   bg-eval 3    install the wheels, wait for the infer job, start eval in the background, wait for it
-#   bg-e2e 3     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
+#   bg-eval 2    install the wheels, wait for the infer job, start eval in the background, wait for it
+#   bg-e2e 2     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 # Budget: each refused start costs 90-180 s of the session's 30 min and a start ~1-6 min of held time; the
-# wheels + eval plan needs ~15 min after the start, so with less left run only the wheel-less steps (infer, train).
+# wheels + eval plan needs ~12 min after the start, so with less left run only the wheel-less step (infer).
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
@@ -49,7 +47,7 @@ poll() {  # poll NAME SECONDS: wait for job NAME, copying its outputs to $OUT ev
   copy_out "$1"
   if [ -e /root/work/"$1".done ]; then say "$1 done: $(cat /root/work/"$1".done)"; else say "$1 still running"; fi
 }
-[[ "$group" =~ ^[0-9]+$ ]] && cp .whl/g"$group"/* /root/whl/
+[[ "$group" =~ ^[0-9]+$ ]] && cp .whl/[gp]"$group"/* /root/whl/  # the group this call carried
 case "$step" in
   infer)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
@@ -72,7 +70,7 @@ PY
     run timeout 110 python -m dem_jax.profiling --config full --variant "$best" --calls 30 --out /root/work/prof
     cp /root/work/prof/profile_summary.json "$OUT/prof_best.json"; gzip -c /root/work/prof/hlo.txt > "$OUT/hlo_best.txt.gz" ;;
   train)
-    python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site /root/whl/ml_collections*.whl
+    bash benchmarks/gpu_run.sh install || exit 1
     run timeout 240 python -m dem_jax.bench latency --config full --rows cached --batch 8,32,128 --warmup 10 \
       --iters 50 --variants conv+packed --json "$OUT/lat_batch.json"
     run timeout 300 python train.py --config dem.py:synthetic --workdir /root/ck --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.total_steps=2 --config.checkpoint.every=2 --config.checkpoint.async_save=False --config.log.every=10
@@ -93,15 +91,16 @@ PY
     copy_repo && bg e2e e2e; poll e2e $((${DEADLINE:-570} - SECONDS)) ;;
   poll) poll "$group" $((${DEADLINE:-570} - SECONDS)) ;;
   install|demos)
-    (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
-    # warp travels as its wheel without the two libraries (warp_lite.zip) + the libraries xz-compressed (163 MB in
-    # all instead of 205: three calls carry every wheel)
-    for z in /root/whl/*_lite.zip; do [ -e "$z" ] && python3 -m zipfile -e "$z" /tmp/site; done
-    for x in /root/whl/*.so.xz; do [ -e "$x" ] || continue; so=/tmp/site/warp/bin/$(basename "${x%.xz}")
-      mkdir -p /tmp/site/warp/bin; python3 -c "import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], 'wb'))" "$x" "$so"
-      chmod 755 "$so"; done
-    python -c "import mujoco, warp, av, mujoco.mjx; print('wheels ok', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt"
+    if [ -e /root/whl/site.tar.xz.part00 ]; then  # pack_wheels.py's layout: one xz tar of site-packages
+      n=$(ls /root/whl/site.tar.xz.part* | wc -l); say "unpacking $n wheel part(s)"
+      cat /root/whl/site.tar.xz.part* | python3 -c "import sys, tarfile
+tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filter='fully_trusted')" || exit 1
+    else  # device-wheels.sh's layout: wheels, split ones as .partNN
+      (cd /root/whl && for f in *.part00; do [ -e "$f" ] || continue; w=${f%.part00}; cat "$w".part* > "$w" && rm "$w".part*; done)
+      python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
+    fi
+    python -c "import mujoco, warp, av, ml_collections, mujoco.mjx; print('wheels ok', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt"
+    python -c "import mujoco.mjx" 2>/dev/null || exit 1
     [ "$step" = install ] && exit 0
     run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --workers 8 --out /root/data ;;
   eval)
