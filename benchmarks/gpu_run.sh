@@ -106,8 +106,11 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
-    run timeout 580 python evaluate.py $src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --one-program --compute-dtype bfloat16 --out /root/ev
-    cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null ;;
+    args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16"
+    run timeout 580 python evaluate.py $args --one-program --out /root/ev
+    # one program for 800 worlds is untried on a GPU: if it fails (memory), one program per task, compiles overlapping
+    [ -e /root/ev/results.json ] || [ $SECONDS -gt 480 ] || run timeout $((580 - SECONDS)) python evaluate.py $args --compile-workers 8 --out /root/ev_tasks
+    cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null; cp /root/ev_tasks/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
   sim)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16
     run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only ;;

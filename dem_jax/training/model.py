@@ -24,12 +24,12 @@ import numpy as np
 
 from dem_jax.heads import act, diffusion, flow_matching, head_apply_fn, meanflow
 from dem_jax.heads.transformer import SIZES, TokenTransformer, init_head
+from dem_jax.inference_weights import dtype as _dtype
 from dem_jax.normalization import Normalizer
 from dem_jax.training.optimizer import apply_no_update
 from dem_jax.vision import build_vision, preprocess_images
 
 HEADS = ("meanflow", "flow_matching", "diffusion", "act")
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 @dataclasses.dataclass
@@ -41,12 +41,6 @@ class TrainModel:
     loss_fn: Callable
     head: TokenTransformer
     norm_stats: dict
-
-
-def _dtype(name: str):
-    if name not in _DTYPES:
-        raise ValueError(f"unknown dtype {name!r}; expected one of {sorted(_DTYPES)}")
-    return _DTYPES[name]
 
 
 def normalizers_from_stats(stats: dict) -> dict[str, Normalizer]:
