@@ -120,6 +120,15 @@ def build_language(config: PolicyConfig):
     return make_language_encoder(kind, **kw)
 
 
+def _as_input(x, dtype):
+    """An argument of the jitted call as ``dtype`` without an eager JAX op: a jax array of that dtype as it is,
+    another jax array converted on its device, anything else as a numpy array (jit copies it to the device).
+    ``jnp.asarray`` per argument cost ~0.4 ms of host time per call on a 2-core CPU (3 of them per cached call)."""
+    if isinstance(x, jax.Array):
+        return x if x.dtype == dtype else x.astype(dtype)
+    return np.asarray(x, dtype)
+
+
 class Policy:
     """Config + params ``{"vision", "head", ["language"]}`` + normalisers ``{"action", "proprio"}``."""
 
@@ -321,7 +330,7 @@ class Policy:
     def language_inputs(self, instruction, batch: int) -> dict:
         """instruction -> the language arguments of the jitted act function (see module docstring)."""
         if isinstance(instruction, tuple):
-            tokens, mask = jnp.asarray(instruction[0], jnp.float32), jnp.asarray(instruction[1], bool)
+            tokens, mask = _as_input(instruction[0], np.float32), _as_input(instruction[1], np.bool_)
             if tokens.ndim != 3 or tokens.shape[-1] != self.lang_dim or mask.shape != tokens.shape[:2]:
                 raise ValueError(f"cached instruction must be (tokens [B, T, {self.lang_dim}], mask [B, T]), "
                                  f"got {tokens.shape} and {mask.shape}")
@@ -336,10 +345,11 @@ class Policy:
         self._check_length(texts)
         if self.config.language_per_step:
             ids, mask = self.language.tokenize(texts)
-            ids = np.pad(ids, ((0, 0), (0, self.language.max_tokens - ids.shape[1])))
-            mask = np.pad(mask, ((0, 0), (0, self.language.max_tokens - mask.shape[1])))
+            if ids.shape[1] < self.language.max_tokens:  # (np.pad costs ~0.4 ms of host time even for width 0)
+                ids = np.pad(ids, ((0, 0), (0, self.language.max_tokens - ids.shape[1])))
+                mask = np.pad(mask, ((0, 0), (0, self.language.max_tokens - mask.shape[1])))
             lp = None if self.config.packed_weights else self.inference_params()["language"]
-            return self._broadcast(dict(lang_ids=jnp.asarray(ids), lang_mask=jnp.asarray(mask), lang_params=lp), batch)
+            return self._broadcast(dict(lang_ids=ids, lang_mask=mask, lang_params=lp), batch)
         key = tuple(texts)
         if key not in self._tok_cache:  # device arrays per instruction batch (no host work per call)
             if len(self._tok_cache) > 256:
@@ -369,8 +379,8 @@ class Policy:
         lang = dict(lang_tokens=None, lang_mask=None, lang_ids=None, lang_params=None)
         lang.update(self.language_inputs(instruction, b))
         if z0 is not None:
-            z0 = jnp.asarray(z0, jnp.float32)
+            z0 = _as_input(z0, np.float32)
             if z0.shape != (b, self.config.chunk, self.config.action_dim):
                 raise ValueError(f"z0 must be [{b}, {self.config.chunk}, {self.config.action_dim}], got {z0.shape}")
-        return self._act_jit(self.call_params(), self.normalizers, images, jnp.asarray(state, jnp.float32), **lang,
+        return self._act_jit(self.call_params(), self.normalizers, images, _as_input(state, np.float32), **lang,
                              z0=z0, key=rng, nfe=nfe or self.config.nfe)

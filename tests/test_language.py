@@ -11,6 +11,7 @@ from dem_jax.language import (BertConfig, NeoBERTConfig, bert_tokenizer,
                               load_bert, load_neobert, make_language_encoder, minilm_dir,
                               neobert_rules, neobert_shapes, tokenize)
 from dem_jax.language.neobert import apply_rope_interleaved, rope_freqs
+from dem_jax.language.tokenizer import batch_tokenizer
 from tests._reference_models import neobert_random_state_dict, neobert_reference, randomize_
 
 SENTENCES = ["open the left drawer", "Pick up the red mug and place it in the sink.",
@@ -39,6 +40,21 @@ def test_tokenizer_matches_transformers():
     np.testing.assert_array_equal(mask, np.asarray(ref["attention_mask"], bool))
     long_ids, long_mask = tokenize(tok, ["word " * 100])
     assert long_mask.all() and long_ids[0, 0] == 101 and long_ids[0, -1] == 102
+
+
+def test_batch_tokenizer_matches_tokenize():
+    tok = bert_tokenizer()
+    texts = SENTENCES + ["", "Put the MUG in the cafe's cabinet, please!", "word " * 100, " tabs\tand\nnewlines ",
+                         "\u00fcn\u00efc\u00f6d\u00e9 \u4e2d\u6587 \U0001f642"]
+    for n in (32, 8):
+        ids, mask = batch_tokenizer(tok, n)(texts)
+        ref_ids, ref_mask = tokenize(tok, texts, n)
+        assert ids.dtype == np.int32 and mask.dtype == bool and ids.shape == (len(texts), n)
+        np.testing.assert_array_equal(ids, ref_ids)
+        np.testing.assert_array_equal(mask, ref_mask)
+    assert batch_tokenizer(tok)([])[0].shape == (0, 32)
+    with pytest.raises(TypeError):
+        batch_tokenizer(tok)([3])
 
 
 def test_neobert_full_size_count_and_released_keys_load_strictly():

@@ -45,6 +45,23 @@ def test_act_shapes_and_no_recompile(pol):
     assert pol.trace_count == n and a4.shape == (2, 4, 3)
 
 
+def test_inputs_on_host_or_device_in_any_dtype_give_the_same_call(pol):
+    """act takes numpy / jax arrays of other dtypes for state, z0 and cached tokens: same actions, no retrace."""
+    imgs, st = _obs(seed=5)
+    tok, mask = pol.language.encode(["close the door"])
+    z0 = np.asarray(jax.random.normal(jax.random.key(6), (2, 4, 3)))
+    ref = np.asarray(pol.act(imgs, st, (tok, mask), z0=z0))
+    n = pol.trace_count
+    alt = [(jnp.asarray(st), np.asarray(tok), np.asarray(mask).astype(np.int32), jnp.asarray(z0)),
+           (st.astype(np.float64), jnp.asarray(tok), jnp.asarray(mask), z0.astype(np.float16).astype(np.float64))]
+    for s_, t_, m_, z_ in alt:
+        a = np.asarray(pol.act(imgs, s_, (t_, m_), z0=z_))
+        np.testing.assert_allclose(a, ref, rtol=1e-6, atol=1e-3 if z_.dtype == np.float64 else 0)
+    assert pol.trace_count == n
+    with pytest.raises(ValueError, match="z0 must be"):
+        pol.act(imgs, st, (tok, mask), z0=z0[:, :2])
+
+
 def test_zero_head_gives_z0_times_std_plus_mean(pol):
     imgs, st = _obs()
     old = dict(pol.normalizers)

@@ -21,7 +21,7 @@ import numpy as np
 from dem_jax.checkpoints import hf
 from dem_jax.language.bert import Bert, BertConfig, bert_rules
 from dem_jax.language.neobert import NeoBERT, NeoBERTConfig, neobert_rules
-from dem_jax.language.tokenizer import MAX_TOKENS, bert_tokenizer, check_texts, minilm_dir, tokenize
+from dem_jax.language.tokenizer import MAX_TOKENS, batch_tokenizer, bert_tokenizer, check_texts, minilm_dir
 
 KINDS = ("minilm", "neobert", "bert", "one_hot", "none")
 NEOBERT_HUB_ID = "chandar-lab/NeoBERT"
@@ -89,7 +89,7 @@ class LanguageEncoder:
 def _transformer(kind, module, config, params, tok, max_tokens) -> LanguageEncoder:
     return LanguageEncoder(kind, config.hidden_size, max_tokens, params,
                            lambda p, i, m: module.apply({"params": p}, i, m),
-                           lambda texts: tokenize(tok, texts, max_tokens), module, config)
+                           batch_tokenizer(tok, max_tokens), module, config)
 
 
 def load_bert(checkpoint, dtype=jnp.float32) -> tuple[Bert, dict]:

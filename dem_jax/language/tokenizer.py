@@ -76,3 +76,31 @@ def check_ids(ids, mask, max_length: int):
     if ids.shape[1] > max_length:
         raise ValueError(f"sequence length {ids.shape[1]} exceeds max_length {max_length}")
     return jnp.ones(ids.shape, bool) if mask is None else mask.astype(bool)
+
+
+def batch_tokenizer(tok, max_tokens: int = MAX_TOKENS):
+    """``texts -> (ids int32 [B, max_tokens], mask bool [B, max_tokens])``, the same as :func:`tokenize`.
+
+    Calls a copy of ``tok``'s Rust backend with truncation and padding set once, instead of the transformers
+    wrapper that sets them on every call (~0.35 ms of host time per call on a 2-core CPU: per-step policy calls
+    tokenise every time). Falls back to :func:`tokenize` for a tokenizer without a backend.
+    """
+    backend = getattr(tok, "backend_tokenizer", None)
+    if backend is None:
+        return lambda texts: tokenize(tok, texts, max_tokens)
+    if max_tokens < 2:
+        raise ValueError(f"max_tokens must be >= 2 ([CLS] and [SEP]), got {max_tokens}")
+    from tokenizers import Tokenizer
+
+    fast = Tokenizer.from_str(backend.to_str())
+    fast.enable_truncation(max_length=max_tokens)
+    fast.enable_padding(length=max_tokens, pad_id=tok.pad_token_id, pad_token=tok.pad_token)
+
+    def run(texts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        texts = check_texts(texts)
+        if not texts:
+            return np.zeros((0, max_tokens), np.int32), np.zeros((0, max_tokens), bool)
+        encs = fast.encode_batch(texts)
+        return (np.asarray([e.ids for e in encs], np.int32), np.asarray([e.attention_mask for e in encs], bool))
+    return run
+
