@@ -345,7 +345,7 @@ class Policy:
         self._check_length(texts)
         if self.config.language_per_step:
             ids, mask = self.language.tokenize(texts)
-            if ids.shape[1] < self.language.max_tokens:  # (np.pad costs ~0.4 ms of host time even for width 0)
+            if ids.shape[1] < self.language.max_tokens:  # (np.pad costs ~0.2 ms of host time even for width 0)
                 ids = np.pad(ids, ((0, 0), (0, self.language.max_tokens - ids.shape[1])))
                 mask = np.pad(mask, ((0, 0), (0, self.language.max_tokens - mask.shape[1])))
             lp = None if self.config.packed_weights else self.inference_params()["language"]

@@ -103,4 +103,3 @@ def batch_tokenizer(tok, max_tokens: int = MAX_TOKENS):
         encs = fast.encode_batch(texts)
         return (np.asarray([e.ids for e in encs], np.int32), np.asarray([e.attention_mask for e in encs], bool))
     return run
-
