@@ -100,7 +100,7 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
       python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site /root/whl/*.whl
     fi
     python -c "import mujoco, warp, av, ml_collections, mujoco.mjx; print('wheels ok', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt"
-    python -c "import mujoco.mjx" 2>/dev/null || exit 1
+    [ "${PIPESTATUS[0]}" = 0 ] || exit 1
     [ "$step" = install ] && exit 0
     run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --workers 8 --out /root/data ;;
   eval)

@@ -73,7 +73,7 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
     vision and head compute in it, and their weights are cast to it once per evaluation
     (``PolicyFn.prepare``) instead of per call inside the program."""
     from dem_jax.heads import TokenTransformer, head_apply_fn
-    from dem_jax.inference_weights import DTYPES, cast_floating
+    from dem_jax.inference_weights import DTYPES, cast_floating, dtype as to_dtype
     from dem_jax.normalization import Normalizer
     from dem_jax.training.model import head_dims
     from dem_jax.vision import build_vision, preprocess_images
@@ -85,7 +85,7 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
             raise ValueError(f"norm_stats lack {key!r} mean/std (have {sorted(norm_stats)})")
     if compute_dtype is not None and compute_dtype not in DTYPES:
         raise ValueError(f"compute_dtype must be one of {sorted(DTYPES)}, got {compute_dtype!r}")
-    dtype = DTYPES[compute_dtype or m.get("vision_dtype", "float32")]
+    dtype = to_dtype(compute_dtype or m.get("vision_dtype", "float32"))
     image_size = int(d.get("image_size", 256))
     vision = build_vision(m.get("vision", "dinov3_convnext_base"), image_size, dtype=dtype,
                           out_stage=m.get("vision_out_stage", 3))
@@ -94,7 +94,7 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
     chunk, adim = int(d.get("chunk", 16)), int(d.get("action_dim", 12))
     head = TokenTransformer(vis_dim=vision.dim, lang_dim=enc.dim, proprio_dim=int(d.get("state_dim", 16)),
                             action_dim=adim, chunk=chunk, dim=dim, depth=depth, heads=heads,
-                            dtype=DTYPES[compute_dtype or m.get("head_dtype", "float32")])
+                            dtype=to_dtype(compute_dtype or m.get("head_dtype", "float32")))
     apply_head = head_apply_fn(head)
     state_norm = Normalizer.from_mean_std(norm_stats["state"]["mean"], norm_stats["state"]["std"])
     action_norm = Normalizer.from_mean_std(norm_stats["action"]["mean"], norm_stats["action"]["std"])
