@@ -38,7 +38,7 @@ def parse_args(argv=None):
                         "threads while earlier tasks roll out; same results)")
     p.add_argument("--one-program", action="store_true",
                    help="every task in one mixed batch and one compiled program (--num-envs worlds per task; "
-                        "one compile instead of one per task; other layouts from the same seed range)")
+                        "one compile instead of one per task; the per-task runs' layouts and instructions)")
     p.add_argument("--compute-dtype", choices=("bfloat16", "float32"), default=None,
                    help="vision + head compute dtype of --checkpoint / --random-init, their weights cast to it "
                         "once (default: the config's model.vision_dtype / model.head_dtype)")

@@ -128,10 +128,19 @@ class KitchenEnv:
         succ = self._task_switch(tid, "success", d, info)
         return d, info, succ
 
-    def _reset(self, rng: jax.Array, task_ids: jax.Array | None = None) -> State:
-        """rng: PRNG key; task_ids int32 [N] (optional; default: world w gets task w mod T)."""
+    @staticmethod
+    def layout_seeds(rng: jax.Array, n: int) -> jax.Array:
+        """The layout seeds ``reset(rng)`` gives n worlds, before ``seed_offset``: int32 [n] in [0, 2^30)."""
+        return jax.random.randint(rng, (n,), 0, 2 ** 30)
+
+    def _reset(self, rng: jax.Array, task_ids: jax.Array | None = None, seeds: jax.Array | None = None) -> State:
+        """rng: PRNG key; task_ids int32 [N] (optional; default: world w gets task w mod T); seeds int32 [N]
+        (optional; default ``layout_seeds(rng, N)``): each world's layout / task-init seed before
+        ``seed_offset`` (a world's layout, object placement and templated instruction depend on it alone)."""
         n = self.num_worlds
-        seeds = jax.random.randint(rng, (n,), 0, 2 ** 30) + self.seed_offset
+        if seeds is not None and tuple(seeds.shape) != (n,):
+            raise ValueError(f"seeds must have shape ({n},), got {tuple(seeds.shape)}")
+        seeds = (self.layout_seeds(rng, n) if seeds is None else seeds) + self.seed_offset
         keys = jax.vmap(jax.random.PRNGKey)(seeds)
         tids = (jp.arange(n) % len(self.tasks)).astype(jp.int32) if task_ids is None else task_ids
         d, info, succ = jax.vmap(self._reset_one)(keys, tids, seeds.astype(jp.int32))

@@ -9,7 +9,8 @@ import pytest
 
 import envs
 from dem_jax.evaluation import evaluate
-from dem_jax.evaluation.seeds import seed_split
+from dem_jax.evaluation.runner import eval_instructions
+from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET, seed_split
 from envs.paraphrases import load_paraphrases
 
 TASKS = ["TurnOnMicrowave", "OpenDrawer"]  # horizons 450 and 750
@@ -43,7 +44,14 @@ def test_one_program_evaluates_every_task_with_its_own_instructions(tmp_path):
         for text in e["instructions"]:  # a held-out paraphrase of this task (slot filled in)
             assert any(pat.match(text) for pat in pats), (task, text)
         assert all(1 <= n <= 40 for n in e["episode_length"])
-    assert len(set(seeds)) == len(seeds)
+    # The episodes of a per-task run: batch b's worlds get layout_seeds(PRNGKey(2b)); so both tasks share them.
+    per_task = [envs.KitchenEnv.layout_seeds(jax.random.PRNGKey(2 * b), 2) + EVAL_SEED_OFFSET for b in (0, 1)]
+    expected = np.concatenate(per_task)[:3].tolist()
+    assert seeds == expected * 2 and len(set(expected)) == 3
+    alone = envs.make("OpenDrawer", num_worlds=2, render=False, seed_offset=EVAL_SEED_OFFSET)
+    s0 = alone.reset(jax.random.PRNGKey(0))  # batch 0 of evaluating OpenDrawer on its own
+    assert np.asarray(s0.info["seed"]).tolist() == expected[:2]
+    assert r["tasks"]["OpenDrawer"]["instructions"][:2] == eval_instructions("OpenDrawer", alone.instruction(s0), 0, 0)
     # Each world ran its own task's expert: the microwave button is pressed within ~15 control steps, the
     # drawer takes ~40 (36-40 measured) or runs out the 40.
     micro, drawer = r["tasks"]["TurnOnMicrowave"], r["tasks"]["OpenDrawer"]

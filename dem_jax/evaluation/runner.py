@@ -10,9 +10,10 @@ hook) compile nothing new and keep memory flat.
 
 ``one_program=True`` runs every task in ONE mixed batch instead (``envs.make(list_of_tasks)``: the
 kitchen model is shared, each world runs its own task's init / success / horizon): ``N`` worlds per task,
-``T x N`` in all, world ``w`` doing task ``w mod T``; one compile for all tasks instead of one per task,
-other layouts than the per-task runs (the same evaluation seed range), per-task wall / compile times are
-the shared program's divided by ``T``.
+``T x N`` in all, world ``w`` doing task ``w mod T``; one compile for all tasks instead of one per task.
+Every episode has the layout seed, kitchen layout, object placement and instruction of the same episode
+of the per-task runs (only the policy / expert noise differs: it is drawn for ``T x N`` worlds); per-task
+wall / compile times are the shared program's divided by ``T``.
 """
 from __future__ import annotations
 
@@ -253,7 +254,10 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     res = {t: {"succ": [], "length": [], "seeds": [], "texts": []} for t in names}
     lat, wall, steps, compile_s = [], 0.0, 0, 0.0
     for b in range(math.ceil(episodes / n)):
-        state0 = env.reset(jax.random.PRNGKey(seed + 2 * b))  # task_ids default: w mod T
+        # World ti + j*T (task ti, its j-th world) gets the layout seed world j of a per-task run gets: the
+        # same layouts, object placements and instructions as evaluating each task on its own.
+        k_reset = jax.random.PRNGKey(seed + 2 * b)
+        state0 = env.reset(k_reset, seeds=jax.numpy.repeat(env.layout_seeds(k_reset, n), t_n))
         templated = env.instruction(state0)
         instr = [""] * (t_n * n)
         for ti, task in enumerate(names):
