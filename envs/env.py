@@ -80,6 +80,7 @@ class KitchenEnv:
             d0 = mjx.make_data(self.mjm)
             self.warp_sizes = dict(naconmax=WARP_CONTACT_FACTOR * int(d0._impl.contact.dist.shape[0]) * num_worlds,
                                    njmax=WARP_CONTACT_FACTOR * int(d0._impl.efc_J.shape[0]))
+            self._static_geoms = _static_geoms(self.mjm)
         self.renderer = Renderer(self.mjm, num_worlds, resolution) if render else None
         self.reset = jax.jit(self._reset)
         self.step = jax.jit(self._step)
@@ -87,7 +88,8 @@ class KitchenEnv:
 
     # ---------------------------------------------------------------- helpers
     def _model(self, fields):
-        return self.mx.tree_replace(fields)
+        # geom_aabb is [ngeom, 6] in MuJoCo / the JAX impl and [ngeom, 2, 3] (center, half size) in Warp's
+        return self.mx.tree_replace(dict(fields, geom_aabb=fields["geom_aabb"].reshape(self.mx.geom_aabb.shape)))
 
     def _obs_state(self, d) -> jp.ndarray:
         ids = self.ids
@@ -110,6 +112,20 @@ class KitchenEnv:
             return branches[0](self.ctx, *args)
         return jax.lax.switch(tid, [lambda *a, f=f: f(self.ctx, *a) for f in branches], *args)
 
+    def _place_static_geoms(self, d):
+        """One world's mjx.Data (Warp impl) with every static geom posed from its body's pose.
+
+        MuJoCo Warp computes the world pose of geoms on bodies welded to the world (our counter-top
+        fixtures, the wall cabinet) once, in ``make_data``, from the model's ``body_pos``, and never
+        again: with per-world ``body_pos`` (the layout) they would collide and render at the default
+        layout. Body poses (``xpos`` / ``xmat``) do follow the per-world model, so the geoms are placed here.
+        """
+        g, local_pos, local_mat = self._static_geoms
+        b = self.mjm.geom_bodyid[g]
+        xmat = d.xmat[b]                                          # [G, 3, 3]
+        pos = d.xpos[b] + jp.einsum("gij,gj->gi", xmat, local_pos)
+        return d.replace(geom_xpos=d.geom_xpos.at[g].set(pos), geom_xmat=d.geom_xmat.at[g].set(xmat @ local_mat))
+
     # ---------------------------------------------------------------- reset
     def _reset_one(self, rng, tid, seed):
         k_lay, k_task = jax.random.split(rng)
@@ -123,6 +139,8 @@ class KitchenEnv:
         qpos = qpos.at[ids.finger_q].set(jp.array([0.04, -0.04]))
         d = d.replace(qpos=qpos, ctrl=ctrl)
         d = mjx.forward(m, d)
+        if self.impl == "warp":  # place the static geoms at this world's layout, then redo contacts etc.
+            d = mjx.forward(m, self._place_static_geoms(d))
         info = dict(task_id=tid, step=jp.int32(0), seed=seed, instr=instr, goal=goal,
                     latch=jp.bool_(False), fields=fields, layout=lay)
         succ = self._task_switch(tid, "success", d, info)
@@ -198,3 +216,15 @@ class KitchenEnv:
         tids = np.asarray(state.info["task_id"])
         instr = np.asarray(state.info["instr"])
         return [self.tasks[t].instruction(int(i)) for t, i in zip(tids, instr)]
+
+
+def _static_geoms(mjm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ids int [G], local pos f32 [G, 3], local rotation f32 [G, 3, 3]) of the geoms MuJoCo Warp treats as
+    static: on a body welded to the world whose root is not a mocap body."""
+    import mujoco
+    body = mjm.geom_bodyid
+    g = np.nonzero((mjm.body_weldid[body] == 0) & (mjm.body_mocapid[mjm.body_rootid[body]] == -1))[0]
+    mats = np.zeros((len(g), 9))
+    for i, gid in enumerate(g):
+        mujoco.mju_quat2Mat(mats[i], mjm.geom_quat[gid])
+    return g, mjm.geom_pos[g].astype(np.float32), mats.reshape(-1, 3, 3).astype(np.float32)

@@ -2,7 +2,8 @@
 
 `sample(rng, kit)` returns (fields, layout) for ONE world (vmap it):
 - fields: model fields that differ per world — body_pos (fixture placement), geom_rgba (colours of
-  every kitchen surface), geom_size / geom_rbound (pick object size), light_pos / light_dir /
+  every kitchen surface), geom_size / geom_rbound / geom_aabb (pick object size; the bounding box is what
+  MuJoCo Warp's broadphase tests), light_pos / light_dir /
   light_diffuse, cam_pos / cam_quat (scene camera jitter);
 - layout: what tasks need to know — `slot` int32 [5] (slot index of each counter fixture in
   kitchen_mjcf.COUNTER_FIXTURES order), `fixture_y` f32 [5] (m), `drawer_y`, `cabinet_y` (m).
@@ -16,7 +17,7 @@ import numpy as np
 
 from envs import kitchen_mjcf as km
 
-FIELDS = ("body_pos", "geom_rgba", "geom_size", "geom_rbound", "light_pos", "light_dir",
+FIELDS = ("body_pos", "geom_rgba", "geom_size", "geom_rbound", "geom_aabb", "light_pos", "light_dir",
           "light_diffuse", "cam_pos", "cam_quat")
 
 # Base colour (RGB) and per-channel jitter for every palette slot, in km.PALETTE order.
@@ -63,6 +64,7 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     half = half.at[:2].set(jp.minimum(half[:2], 0.03))  # stays graspable (gripper opens 8 cm)
     geom_size = jp.asarray(mjm.geom_size, jp.float32).at[gid].set(half)
     geom_rbound = jp.asarray(mjm.geom_rbound, jp.float32).at[gid].set(jp.linalg.norm(half))
+    geom_aabb = jp.asarray(mjm.geom_aabb, jp.float32).at[gid, 3:].set(half)  # [center, half size], local
 
     light_pos = jp.asarray(mjm.light_pos, jp.float32) + jax.random.uniform(
         ks[5], mjm.light_pos.shape, minval=-0.4, maxval=0.4)
@@ -81,7 +83,7 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     cam_quat = cam_quat.at[0].set(_quat_mul(dq, cam_quat[0]))
 
     fields = dict(body_pos=body_pos, geom_rgba=geom_rgba, geom_size=geom_size,
-                  geom_rbound=geom_rbound, light_pos=light_pos, light_dir=light_dir,
+                  geom_rbound=geom_rbound, geom_aabb=geom_aabb, light_pos=light_pos, light_dir=light_dir,
                   light_diffuse=light_diffuse, cam_pos=cam_pos, cam_quat=cam_quat)
     layout = dict(slot=slot, fixture_y=fixture_y, drawer_y=drawer_y, cabinet_y=prep_y)
     return fields, layout

@@ -47,9 +47,10 @@ def _task(name):
 def default_impl() -> str:
     """MJX physics implementation used when `make` is given none: ``$DEM_JAX_MJX_IMPL`` if set, else "jax".
 
-    "warp" (MuJoCo Warp kernels) steps much faster on a GPU, but the scripted experts are tuned on the JAX
-    impl and do not transfer yet: PickPlaceCounterToCabinet's expert succeeds 2/8 under Warp vs 8/8 under JAX
-    on the same seeds (CPU, 2026-12-15; OpenDrawer 8/8 under both). Set the variable to "warp" to opt in.
+    "warp" (MuJoCo Warp kernels; set the variable to opt in) runs every task's scripted expert 16/16 on the
+    same seeds as the JAX impl since the env re-poses Warp's static geoms per world (CPU, 2026-12-17:
+    ``DEM_JAX_MJX_IMPL=warp python -m envs.expert_eval --seeds 16 --batch 8``). It stays opt-in until it has
+    been timed against the JAX impl on a GPU with correct contact buffers (docs/performance.md).
     """
     impl = os.environ.get("DEM_JAX_MJX_IMPL", "") or "jax"
     if impl not in ("jax", "warp"):

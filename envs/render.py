@@ -4,7 +4,7 @@ The render context fixes nworld and resolution at creation. Physics may run in t
 before each render the world poses it computed (geom/camera poses, lights from the per-world
 model fields) are copied into per-world Warp Data (`jax.vmap(mjx.make_data(impl="warp"))`, made
 inside the traced call), then `refit_bvh` + `render` run under vmap with per-world Warp model
-fields (geom_rgba, lights). Camera 0 = scene (robot-mounted), camera 1 = wrist.
+fields (geom_rgba, geom_size, lights). Camera 0 = scene (robot-mounted), camera 1 = wrist.
 """
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ import jax.numpy as jp
 import mujoco
 from mujoco import mjx
 
-RENDER_FIELDS = ("geom_rgba", "light_diffuse")
+#: Per-world model fields the ray tracer reads (geom_size: the pick object's size, for the BVH and the hits).
+RENDER_FIELDS = ("geom_rgba", "geom_size", "light_diffuse")
 
 
 class Renderer:

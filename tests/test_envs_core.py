@@ -108,6 +108,21 @@ def _world_of(env, state, name):
     return names.index(name)
 
 
+def test_renderer_draws_the_pick_object_at_its_worlds_size(env, state0):
+    """Three copies of the pick-and-place world, the third with a 3x larger box: the images differ, and
+    only there (the renderer used the model's nominal box size for every world before)."""
+    from envs.render import Renderer
+    w = _world_of(env, state0, "PickPlaceCounterToCabinet")
+    gid = int(env.mjm.body_geomadr[env.ids.body["obj"]])
+    fields = jax.tree.map(lambda x: jp.stack([x[w], x[w], x[w]]), state0.info["fields"])
+    fields["geom_size"] = fields["geom_size"].at[2, gid].multiply(3.0)
+    d = state0.data
+    poses = [jp.stack([x[w]] * 3) for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat)]
+    img = np.asarray(jax.jit(Renderer(env.mjm, 3, RES))(fields, *poses)).astype(np.int32)
+    np.testing.assert_array_equal(img[0], img[1])
+    assert np.abs(img[2] - img[0]).sum(-1).astype(bool).sum() > 10  # pixels the larger box covers
+
+
 def test_turn_off_stove_init_and_predicate(env, state0):
     from envs import kitchen_mjcf as km
     from envs.tasks import turn_off_stove as tos
@@ -147,3 +162,18 @@ def test_warp_impl_buffers_hold_every_contact():
     ncon, nefc = d0._impl.contact.dist.shape[0], d0._impl.efc_J.shape[0]
     assert env.warp_sizes == {"naconmax": 2 * ncon * 3, "njmax": 2 * nefc}
     assert env.warp_sizes["naconmax"] > 48 and env.warp_sizes["njmax"] > 64  # MuJoCo Warp's defaults here
+
+
+@pytest.mark.slow
+def test_warp_impl_places_static_geoms_at_each_worlds_layout():
+    """MuJoCo Warp poses geoms of world-welded bodies once, from the model's body_pos; the env re-poses them
+    from each world's layout. (Before: the fixtures collided and rendered at the default layout, so the
+    pick-and-place expert released its object onto a cabinet shelf that was not there: 2/8 vs 8/8.)"""
+    key, zero = jax.random.PRNGKey(0), jp.zeros((3, 12))
+    warp = envs.make("PickPlaceCounterToCabinet", num_worlds=3, render=False, impl="warp")
+    ref = envs.make("PickPlaceCounterToCabinet", num_worlds=3, render=False, impl="jax")
+    s_warp, s_ref = warp.reset(key), ref.reset(key)
+    assert np.ptp(np.asarray(s_ref.info["layout"]["cabinet_y"])) > 0.5  # the worlds' layouts differ
+    for s_w, s_r in ((s_warp, s_ref), (warp.step_physics(s_warp, zero), ref.step_physics(s_ref, zero))):
+        np.testing.assert_allclose(s_w.data.geom_xpos, s_r.data.geom_xpos, atol=1e-4)
+        np.testing.assert_allclose(s_w.data.geom_xmat, s_r.data.geom_xmat, atol=1e-4)
