@@ -112,8 +112,8 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     [ -e /root/ev/results.json ] || [ $SECONDS -gt 480 ] || run timeout $((580 - SECONDS)) python evaluate.py $args --compile-workers 8 --out /root/ev_tasks
     cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null; cp /root/ev_tasks/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
   sim)
-    run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16
-    run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only
+    run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl jax
+    run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only --impl jax
     # the Warp impl with the env's contact buffers and per-world static geoms (valid since 2026-12-17)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl warp
     run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only --impl warp ;;
