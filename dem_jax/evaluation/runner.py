@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dem_jax.evaluation import report
@@ -257,7 +258,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
         # World ti + j*T (task ti, its j-th world) gets the layout seed world j of a per-task run gets: the
         # same layouts, object placements and instructions as evaluating each task on its own.
         k_reset = jax.random.PRNGKey(seed + 2 * b)
-        state0 = env.reset(k_reset, seeds=jax.numpy.repeat(env.layout_seeds(k_reset, n), t_n))
+        state0 = env.reset(k_reset, seeds=jnp.repeat(env.layout_seeds(k_reset, n), t_n))
         templated = env.instruction(state0)
         instr = [""] * (t_n * n)
         for ti, task in enumerate(names):
