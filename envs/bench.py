@@ -1,7 +1,10 @@
 """Throughput: `python -m envs.bench --worlds 16 --resolution 64 --steps 48`.
 
 Prints control steps/s (and world-steps/s) with both cameras rendered every 8 control steps, and
-physics-only control steps/s. Compile time is excluded (one warm-up pass). Not a test.
+physics-only control steps/s. Compile time is excluded (one warm-up pass). Not a test. The physics-only
+pass runs twice from the same state with the same actions' keys; the largest |qpos| difference between the
+two end states (radians / metres) tells whether the impl is bit-reproducible on this device (MuJoCo Warp's GPU
+collision uses atomics).
 """
 from __future__ import annotations
 
@@ -10,11 +13,13 @@ import time
 
 import envs  # noqa: F401  (configures XLA before jax)
 import jax
+import jax.numpy as jnp
 
 
 def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int = 8, impl: str | None = None,
           physics_only: bool = False) -> dict:
-    """Control steps/s with cameras every ``render_every`` steps (None if ``physics_only``) and physics only."""
+    """Control steps/s with cameras every ``render_every`` steps (None if ``physics_only``) and physics only,
+    plus ``repeat_max_abs_dqpos``: max |qpos| difference between two identical physics-only passes."""
     impl = impl or envs.registry.default_impl()
     env = envs.make(task, num_worlds=worlds, resolution=resolution, render=not physics_only, impl=impl)
     ex = envs.expert(env)
@@ -24,7 +29,7 @@ def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int
     jax.block_until_ready(env.step_physics(s, a) if physics_only else (env.step(s, a), env.step_physics(s, a)))
     compile_s = time.perf_counter() - t0  # reset above is compiled separately
 
-    def run(with_render: bool) -> float:
+    def run(with_render: bool):
         st = s
         t = time.perf_counter()
         for i in range(steps):
@@ -32,11 +37,14 @@ def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int
             render_now = with_render and (i % render_every == render_every - 1)
             st = env.step(st, act) if render_now else env.step_physics(st, act)
         jax.block_until_ready(st)
-        return steps / (time.perf_counter() - t)
+        return steps / (time.perf_counter() - t), st
 
-    r = None if physics_only else run(True)
-    p = run(False)
-    return dict(render_steps_per_s=r, physics_steps_per_s=p, worlds=worlds, first_step_s=compile_s, impl=impl)
+    r = None if physics_only else run(True)[0]
+    p, end1 = run(False)
+    _, end2 = run(False)
+    dq = float(jnp.max(jnp.abs(end1.data.qpos - end2.data.qpos)))
+    return dict(render_steps_per_s=r, physics_steps_per_s=p, worlds=worlds, first_step_s=compile_s, impl=impl,
+                repeat_max_abs_dqpos=dq)
 
 
 def main():
@@ -59,6 +67,8 @@ def main():
               f"({r['render_steps_per_s'] * w:.0f} world-steps/s)")
     print(f"  control steps/s, physics only:            {r['physics_steps_per_s']:.2f} "
           f"({r['physics_steps_per_s'] * w:.0f} world-steps/s)")
+    print(f"  same run twice, max |qpos difference|:    {r['repeat_max_abs_dqpos']:.3g}"
+          f"{' (bit-reproducible)' if r['repeat_max_abs_dqpos'] == 0 else ''}")
 
 
 if __name__ == "__main__":
