@@ -221,10 +221,7 @@ class KitchenEnv:
 def _static_geoms(mjm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ids int [G], local pos f32 [G, 3], local rotation f32 [G, 3, 3]) of the geoms MuJoCo Warp treats as
     static: on a body welded to the world whose root is not a mocap body."""
-    import mujoco
     body = mjm.geom_bodyid
     g = np.nonzero((mjm.body_weldid[body] == 0) & (mjm.body_mocapid[mjm.body_rootid[body]] == -1))[0]
-    mats = np.zeros((len(g), 9))
-    for i, gid in enumerate(g):
-        mujoco.mju_quat2Mat(mats[i], mjm.geom_quat[gid])
-    return g, mjm.geom_pos[g].astype(np.float32), mats.reshape(-1, 3, 3).astype(np.float32)
+    mats = jax.vmap(ik.quat_to_mat)(jp.asarray(mjm.geom_quat[g], jp.float32))
+    return g, mjm.geom_pos[g].astype(np.float32), np.asarray(mats, np.float32)
