@@ -138,9 +138,9 @@ class KitchenEnv:
         ctrl = ctrl.at[ids.ctrl_arm].set(qpos[ids.arm_q]).at[ids.ctrl_finger].set(jp.array([0.04, -0.04]))
         qpos = qpos.at[ids.finger_q].set(jp.array([0.04, -0.04]))
         d = d.replace(qpos=qpos, ctrl=ctrl)
+        if self.impl == "warp":  # body poses, the static geoms placed from them, then contacts etc.
+            d = self._place_static_geoms(mjx.kinematics(m, d))
         d = mjx.forward(m, d)
-        if self.impl == "warp":  # place the static geoms at this world's layout, then redo contacts etc.
-            d = mjx.forward(m, self._place_static_geoms(d))
         info = dict(task_id=tid, step=jp.int32(0), seed=seed, instr=instr, goal=goal,
                     latch=jp.bool_(False), fields=fields, layout=lay)
         succ = self._task_switch(tid, "success", d, info)

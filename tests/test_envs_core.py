@@ -165,14 +165,21 @@ def test_warp_impl_buffers_hold_every_contact():
 
 
 @pytest.mark.slow
-def test_warp_impl_places_static_geoms_at_each_worlds_layout():
+def test_warp_impl_places_static_geoms_at_each_worlds_layout(monkeypatch):
     """MuJoCo Warp poses geoms of world-welded bodies once, from the model's body_pos; the env re-poses them
     from each world's layout. (Before: the fixtures collided and rendered at the default layout, so the
-    pick-and-place expert released its object onto a cabinet shelf that was not there: 2/8 vs 8/8.)"""
+    pick-and-place expert released its object onto a cabinet shelf that was not there: 2/8 vs 8/8.)
+    The geoms are placed from kinematics alone, so a reset runs one forward pass (it ran two before)."""
+    from mujoco import mjx
+    forwards = []
+    real_forward = mjx.forward
+    monkeypatch.setattr(mjx, "forward", lambda m, d: forwards.append(1) or real_forward(m, d))
     key, zero = jax.random.PRNGKey(0), jp.zeros((3, 12))
     warp = envs.make("PickPlaceCounterToCabinet", num_worlds=3, render=False, impl="warp")
     ref = envs.make("PickPlaceCounterToCabinet", num_worlds=3, render=False, impl="jax")
-    s_warp, s_ref = warp.reset(key), ref.reset(key)
+    s_warp = warp.reset(key)
+    assert len(forwards) == 1  # traced once (vmap), one forward pass per world
+    s_ref = ref.reset(key)
     assert np.ptp(np.asarray(s_ref.info["layout"]["cabinet_y"])) > 0.5  # the worlds' layouts differ
     for s_w, s_r in ((s_warp, s_ref), (warp.step_physics(s_warp, zero), ref.step_physics(s_ref, zero))):
         np.testing.assert_allclose(s_w.data.geom_xpos, s_r.data.geom_xpos, atol=1e-4)
