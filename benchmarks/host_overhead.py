@@ -42,12 +42,10 @@ def main() -> None:
         state = jax.device_put(np.zeros((1, c.proprio_dim), np.float32))
         keys = list(jax.random.split(jax.random.key(0), args.calls))
         pol.act(imgs, state, INSTRUCTION, rng=keys[0]).block_until_ready()  # compile
-        lang = {"lang_tokens": None, "lang_mask": None, "lang_ids": None, "lang_params": None,
-                **pol.language_inputs(INSTRUCTION, 1)}
-        params = pol.call_params()
+        fn, inputs = pol.act_function, pol.act_inputs(imgs, state, INSTRUCTION, rng=keys[0])
 
         def bare(i):
-            return pol._act_jit(params, pol.normalizers, imgs, state, **lang, z0=None, key=keys[i], nfe=c.nfe)
+            return fn(**{**inputs, "key": keys[i]})
         row = "per-step" if per_step else "cached"
         for _ in range(args.repeats):
             act = host_ms(lambda i: pol.act(imgs, state, INSTRUCTION, rng=keys[i]), args.calls)

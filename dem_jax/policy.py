@@ -366,12 +366,17 @@ class Policy:
                 lang[k] = jnp.broadcast_to(lang[k], (batch,) + lang[k].shape[1:])
         return lang
 
-    def act(self, images, state, instruction, rng: jax.Array | None = None, z0=None, nfe: int | None = None):
-        """One policy call: -> actions float32 [B, chunk, action_dim] in raw units (a jax.Array).
+    @property
+    def act_function(self):
+        """The jitted function behind :meth:`act` (pure: ``act_function(**act_inputs(...))`` returns what ``act``
+        returns), for ``.lower(...)`` / ``.compile()``, HLO dumps and calls without ``act``'s input checks.
+        Retraced (a new object) when the packed weight layout changes; fetch it after :meth:`call_params`."""
+        self.call_params()
+        return self._act_jit
 
-        images uint8 [B, K, H, W, 3] (K = num_cameras; resized to image_size inside), state [B, P] raw,
-        instruction str | list[str] | (tokens, mask); ``rng`` draws the noise, or give ``z0 [B, H, A]``.
-        """
+    def act_inputs(self, images, state, instruction, rng: jax.Array | None = None, z0=None,
+                   nfe: int | None = None) -> dict:
+        """The checked keyword arguments of :attr:`act_function` for one call (see :meth:`act`)."""
         self._check_inputs(images, state)
         if (rng is None) == (z0 is None):
             raise ValueError("pass exactly one of rng or z0")
@@ -382,5 +387,14 @@ class Policy:
             z0 = _as_input(z0, np.float32)
             if z0.shape != (b, self.config.chunk, self.config.action_dim):
                 raise ValueError(f"z0 must be [{b}, {self.config.chunk}, {self.config.action_dim}], got {z0.shape}")
-        return self._act_jit(self.call_params(), self.normalizers, images, _as_input(state, np.float32), **lang,
-                             z0=z0, key=rng, nfe=nfe or self.config.nfe)
+        return dict(params=self.call_params(), norms=self.normalizers, images=images,
+                    state=_as_input(state, np.float32), **lang, z0=z0, key=rng, nfe=nfe or self.config.nfe)
+
+    def act(self, images, state, instruction, rng: jax.Array | None = None, z0=None, nfe: int | None = None):
+        """One policy call: -> actions float32 [B, chunk, action_dim] in raw units (a jax.Array).
+
+        images uint8 [B, K, H, W, 3] (K = num_cameras; resized to image_size inside), state [B, P] raw,
+        instruction str | list[str] | (tokens, mask); ``rng`` draws the noise, or give ``z0 [B, H, A]``.
+        """
+        inputs = self.act_inputs(images, state, instruction, rng=rng, z0=z0, nfe=nfe)
+        return self._act_jit(**inputs)

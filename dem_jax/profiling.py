@@ -139,10 +139,7 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
     keys = list(jax.random.split(jax.random.key(1), warmup + calls))
     for i in range(warmup):
         pol.act(imgs, state, INSTRUCTION, rng=keys[i]).block_until_ready()
-    lang = {k: None for k in ("lang_tokens", "lang_mask", "lang_ids", "lang_params")}
-    lang.update(pol.language_inputs(INSTRUCTION, batch))
-    lowered = pol._act_jit.lower(pol.call_params(), pol.normalizers, imgs, state, **lang, z0=None,
-                                 key=keys[0], nfe=cfg.nfe)
+    lowered = pol.act_function.lower(**pol.act_inputs(imgs, state, INSTRUCTION, rng=keys[0]))
     hlo = lowered.compile().as_text()
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "hlo.txt"), "w") as fh:

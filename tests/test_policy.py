@@ -45,6 +45,22 @@ def test_act_shapes_and_no_recompile(pol):
     assert pol.trace_count == n and a4.shape == (2, 4, 3)
 
 
+def test_act_function_is_the_pure_program_behind_act(pol):
+    """act_function(**act_inputs(...)) returns act's actions; it lowers to one program; act_inputs checks inputs."""
+    imgs, st = _obs(seed=7)
+    ref = np.asarray(pol.act(imgs, st, "open the left drawer", rng=jax.random.key(4)))
+    n = pol.trace_count
+    inputs = pol.act_inputs(imgs, st, "open the left drawer", rng=jax.random.key(4))
+    np.testing.assert_array_equal(np.asarray(pol.act_function(**inputs)), ref)
+    assert pol.trace_count == n  # the same compiled program as act
+    hlo = pol.act_function.lower(**inputs).compile().as_text()
+    assert "ENTRY" in hlo
+    other = np.asarray(pol.act_function(**{**inputs, "key": jax.random.key(5)}))
+    assert float(np.abs(other - ref).max()) > 0
+    with pytest.raises(ValueError, match="exactly one of rng or z0"):
+        pol.act_inputs(imgs, st, "open", rng=None)
+
+
 def test_inputs_on_host_or_device_in_any_dtype_give_the_same_call(pol):
     """act takes numpy / jax arrays of other dtypes for state, z0 and cached tokens: same actions, no retrace."""
     imgs, st = _obs(seed=5)
