@@ -40,8 +40,9 @@ def parse_args(argv=None):
                    help="every task in one mixed batch and one compiled program (--num-envs worlds per task; "
                         "one compile instead of one per task; the per-task runs' layouts and instructions)")
     p.add_argument("--compute-dtype", choices=("bfloat16", "float32"), default=None,
-                   help="vision + head compute dtype of --checkpoint / --random-init, their weights cast to it "
-                        "once (default: the config's model.vision_dtype / model.head_dtype)")
+                   help="vision + head (+ fine-tuned language) compute dtype of --checkpoint / --random-init, "
+                        "their weights cast to it once (default: the config's model.vision_dtype / "
+                        "model.head_dtype)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--num-envs", type=int, default=256, help="parallel worlds per batch")
     p.add_argument("--resolution", type=int, default=256, help="camera resolution S (S x S px)")

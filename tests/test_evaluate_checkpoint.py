@@ -1,4 +1,6 @@
 """Checkpoint -> PolicyFn (params only) -> compiled rollout, on the counter env of test_evaluate_rollout."""
+import re
+
 import numpy as np
 import pytest
 
@@ -116,3 +118,39 @@ def test_compute_dtype_casts_vision_and_head_once_per_evaluation(run):
     res = evaluate(dataclasses.replace(pol16, prepare=spy), tasks=[TASK], episodes=4, num_envs=2,
                    resolution=ro_env.resolution, params=params, cache=_cache_with(ro_env), log=None)
     assert res["tasks"][TASK]["batches"] == 2 and len(seen) == 1 and seen[0] is params
+
+
+def test_compute_dtype_covers_a_fine_tuned_language_tower():
+    """A fine-tuned (in-program) MiniLM tower computes in the compute dtype with its weights cast once; a frozen
+    one keeps encoding instructions on the host in float32."""
+    from dem_jax.evaluation.checkpoint import policy_from_config
+
+    config = load_config("dem.py:test", ["model.language=minilm", "model.freeze_language=False"])
+    stats = {"observation.state": {"mean": [0.0] * 16, "std": [1.0] * 16},
+             "action": {"mean": [0.0] * 12, "std": [1.0] * 12}}
+    model = build_train_model(config, stats, ["open the drawer"], jax.random.PRNGKey(0))
+    assert "language" in model.params
+    cfg = config_to_json_dict(config)
+    pol32 = policy_from_config(cfg, model.norm_stats, model.params)
+    pol16 = policy_from_config(cfg, model.norm_stats, model.params, compute_dtype="bfloat16")
+    p16 = pol16.program_params()
+    assert {x.dtype for x in jax.tree.leaves(p16["language"])} == {jnp.dtype(jnp.bfloat16)}
+    leaves, tdef = jax.tree.flatten(model.params["head"])
+    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+    params = {**model.params, "head": tdef.unflatten([x + 0.05 * jax.random.normal(k, x.shape)
+                                                      for x, k in zip(leaves, keys)])}
+    env = CounterEnv([1e9, 1e9], horizon=3)
+    state = env.reset(jax.random.PRNGKey(0))
+    lang = pol16.encode(["Open the drawer.", "Pull the drawer open."])
+    assert set(lang) == {"ids", "mask"}  # token ids: the tower runs inside the program
+    hlo = jax.jit(pol16.act).lower(pol16.program_params(params), state, lang, jax.random.PRNGKey(1)).as_text()
+    dots = re.findall(r"stablehlo.dot_general.*?-> tensor<([^>]*)>", hlo)
+    lang_f32 = [d for d in dots if d.endswith("f32") and d.startswith("2x")]  # [B=2, 32 tokens, ...]
+    assert dots and not lang_f32  # the tower's matmuls run in bf16, not on upcast bf16 weights
+    a32 = np.asarray(jax.jit(pol32.act)(params, state, lang, jax.random.PRNGKey(1)))
+    a16 = np.asarray(jax.jit(pol16.act)(pol16.program_params(params), state, lang, jax.random.PRNGKey(1)))
+    assert not np.array_equal(a32, a16) and np.abs(a32 - a16).max() < 0.05 * np.abs(a32).max() + 0.05
+    frozen = policy_from_config(cfg, model.norm_stats, {k: v for k, v in model.params.items() if k != "language"},
+                                compute_dtype="bfloat16")
+    tokens = frozen.encode(["Open the drawer."])
+    assert tokens["tokens"].dtype == jnp.float32 and "language" not in frozen.program_params()

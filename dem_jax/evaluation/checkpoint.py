@@ -49,10 +49,10 @@ def _sampler(model: Mapping):
     raise ValueError(f"unknown model.head {kind!r}; expected meanflow | flow_matching | diffusion | act")
 
 
-def _language(model: Mapping, task_names):
+def _language(model: Mapping, task_names, dtype=None):
     from dem_jax.language import make_language_encoder
     kind = model.get("language", "neobert")
-    kw = {}
+    kw = {} if dtype is None else {"dtype": dtype}
     if kind in ("minilm", "neobert", "bert") and model.get("language_checkpoint"):
         kw["checkpoint"] = model["language_checkpoint"]
     if kind == "one_hot":
@@ -70,8 +70,9 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
     caller passes params at every call, e.g. the training hook). ``finetuned_language`` (default: whether
     ``params`` has a ``"language"`` entry) selects in-program language on token ids. ``compute_dtype``
     (``"bfloat16"`` | ``"float32"``; default: the config's ``model.vision_dtype`` / ``model.head_dtype``):
-    vision and head compute in it, and their weights are cast to it once per evaluation
-    (``PolicyFn.prepare``) instead of per call inside the program."""
+    vision and head (and a fine-tuned, in-program language tower) compute in it, and their weights are cast to
+    it once per evaluation (``PolicyFn.prepare``) instead of per call inside the program. A frozen language
+    tower encodes each instruction once on the host, in float32."""
     from dem_jax.heads import TokenTransformer, head_apply_fn
     from dem_jax.inference_weights import DTYPES, cast_floating, dtype as to_dtype
     from dem_jax.normalization import Normalizer
@@ -89,7 +90,9 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
     image_size = int(d.get("image_size", 256))
     vision = build_vision(m.get("vision", "dinov3_convnext_base"), image_size, dtype=dtype,
                           out_stage=m.get("vision_out_stage", 3))
-    enc = _language(m, task_names)
+    finetuned_lang = (params is not None and "language" in params) if finetuned_language is None \
+        else bool(finetuned_language)
+    enc = _language(m, task_names, to_dtype(compute_dtype) if compute_dtype and finetuned_lang else None)
     dim, depth, heads = head_dims(_Attr(m))
     chunk, adim = int(d.get("chunk", 16)), int(d.get("action_dim", 12))
     head = TokenTransformer(vis_dim=vision.dim, lang_dim=enc.dim, proprio_dim=int(d.get("state_dim", 16)),
@@ -99,8 +102,6 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
     state_norm = Normalizer.from_mean_std(norm_stats["state"]["mean"], norm_stats["state"]["std"])
     action_norm = Normalizer.from_mean_std(norm_stats["action"]["mean"], norm_stats["action"]["std"])
     sample = _sampler(m)
-    finetuned_lang = (params is not None and "language" in params) if finetuned_language is None \
-        else bool(finetuned_language)
     vis_module = vision.module
 
     def act(p, state, lang, rng):
@@ -129,8 +130,10 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
 
     prepare = None
     if compute_dtype is not None:
-        def prepare(p):  # vision + head weights in the compute dtype (language stays as trained)
-            return {k: cast_floating(v, dtype) if k in ("vision", "head") else v for k, v in p.items()}
+        cast = ("vision", "head", "language") if finetuned_lang else ("vision", "head")
+
+        def prepare(p):  # the in-program towers' weights in the compute dtype
+            return {k: cast_floating(v, dtype) if k in cast else v for k, v in p.items()}
     replan = int(m.get("replan_every", max(1, chunk // 2)))
     return PolicyFn(name, chunk, act, params, encode, needs_images=True,
                     default_replan=min(max(replan, 1), chunk), prepare=prepare)
