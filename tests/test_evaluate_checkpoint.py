@@ -31,6 +31,14 @@ def run(tmp_path_factory):
     return config, model, workdir
 
 
+def _reading_head(params):
+    """params with a head that reads its inputs (the trained-from-zero output layer would return the noise in any
+    dtype): every head tensor + 0.05 N(0, 1)."""
+    leaves, tdef = jax.tree.flatten(params["head"])
+    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+    return {**params, "head": tdef.unflatten([x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])}
+
+
 def test_load_policy_restores_params_and_unnormalises(run):
     config, model, workdir = run
     pol = load_policy(workdir)
@@ -95,11 +103,7 @@ def test_compute_dtype_casts_vision_and_head_once_per_evaluation(run):
     for k in ("vision", "head"):
         assert {x.dtype for x in jax.tree.leaves(p16[k])} == {jnp.dtype(jnp.bfloat16)}
         assert {x.dtype for x in jax.tree.leaves(pol16.params[k])} == {jnp.dtype(jnp.float32)}  # not in place
-    # A head that reads its inputs (the trained-from-zero output layer would return the noise in any dtype).
-    leaves, tdef = jax.tree.flatten(model.params["head"])
-    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
-    head = tdef.unflatten([x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
-    params = {**model.params, "head": head}
+    params = _reading_head(model.params)
     env = CounterEnv([1e9, 1e9], horizon=3)
     state = env.reset(jax.random.PRNGKey(0))
     lang = pol16.encode(["Open the drawer.", "Pull the drawer open."])
@@ -135,10 +139,7 @@ def test_compute_dtype_covers_a_fine_tuned_language_tower():
     pol16 = policy_from_config(cfg, model.norm_stats, model.params, compute_dtype="bfloat16")
     p16 = pol16.program_params()
     assert {x.dtype for x in jax.tree.leaves(p16["language"])} == {jnp.dtype(jnp.bfloat16)}
-    leaves, tdef = jax.tree.flatten(model.params["head"])
-    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
-    params = {**model.params, "head": tdef.unflatten([x + 0.05 * jax.random.normal(k, x.shape)
-                                                      for x, k in zip(leaves, keys)])}
+    params = _reading_head(model.params)
     env = CounterEnv([1e9, 1e9], horizon=3)
     state = env.reset(jax.random.PRNGKey(0))
     lang = pol16.encode(["Open the drawer.", "Pull the drawer open."])
