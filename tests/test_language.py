@@ -55,6 +55,12 @@ def test_batch_tokenizer_matches_tokenize():
     assert batch_tokenizer(tok)([])[0].shape == (0, 32)
     with pytest.raises(TypeError):
         batch_tokenizer(tok)([3])
+    with pytest.raises(ValueError, match="max_tokens must be >= 2"):
+        tokenize(tok, texts, 1)
+    with pytest.raises(ValueError, match="max_tokens must be >= 2"):
+        batch_tokenizer(tok, 1)
+    with pytest.raises(ValueError, match="max_tokens must be >= 2"):  # no Rust backend: checked when built too
+        batch_tokenizer(object(), 1)
 
 
 def test_neobert_full_size_count_and_released_keys_load_strictly():

@@ -51,16 +51,25 @@ def check_texts(texts) -> list[str]:
     return texts
 
 
+def _check_max_tokens(max_tokens: int) -> None:
+    if max_tokens < 2:
+        raise ValueError(f"max_tokens must be >= 2 ([CLS] and [SEP]), got {max_tokens}")
+
+
+def _no_ids(max_tokens: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(ids, mask)`` of zero texts: ``[0, max_tokens]`` each."""
+    return np.zeros((0, max_tokens), np.int32), np.zeros((0, max_tokens), bool)
+
+
 def tokenize(tok, texts: Sequence[str], max_tokens: int = MAX_TOKENS) -> tuple[np.ndarray, np.ndarray]:
     """Texts -> ``(ids int32 [B, max_tokens], mask bool [B, max_tokens])``.
 
     [CLS]/[SEP] count toward ``max_tokens``; longer texts are truncated; padding id 0, mask False.
     """
     texts = check_texts(texts)
-    if max_tokens < 2:
-        raise ValueError(f"max_tokens must be >= 2 ([CLS] and [SEP]), got {max_tokens}")
+    _check_max_tokens(max_tokens)
     if not texts:
-        return np.zeros((0, max_tokens), np.int32), np.zeros((0, max_tokens), bool)
+        return _no_ids(max_tokens)
     enc = tok(texts, padding="max_length", truncation=True, max_length=max_tokens,
               return_token_type_ids=False, return_attention_mask=True)
     ids = np.asarray(enc["input_ids"], np.int32)
@@ -85,11 +94,10 @@ def batch_tokenizer(tok, max_tokens: int = MAX_TOKENS):
     wrapper that sets them on every call (~0.35 ms of host time per call on a 2-core CPU: per-step policy calls
     tokenise every time). Falls back to :func:`tokenize` for a tokenizer without a backend.
     """
+    _check_max_tokens(max_tokens)
     backend = getattr(tok, "backend_tokenizer", None)
     if backend is None:
         return lambda texts: tokenize(tok, texts, max_tokens)
-    if max_tokens < 2:
-        raise ValueError(f"max_tokens must be >= 2 ([CLS] and [SEP]), got {max_tokens}")
     from tokenizers import Tokenizer
 
     fast = Tokenizer.from_str(backend.to_str())
@@ -99,7 +107,7 @@ def batch_tokenizer(tok, max_tokens: int = MAX_TOKENS):
     def run(texts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         texts = check_texts(texts)
         if not texts:
-            return np.zeros((0, max_tokens), np.int32), np.zeros((0, max_tokens), bool)
+            return _no_ids(max_tokens)
         encs = fast.encode_batch(texts)
         return (np.asarray([e.ids for e in encs], np.int32), np.asarray([e.attention_mask for e in encs], bool))
     return run
