@@ -69,7 +69,11 @@ def main(argv=None) -> int:
     if args.compute_dtype and args.policy:
         sys.exit("evaluate.py: --compute-dtype applies to --checkpoint / --random-init only")
     if args.checkpoint:
-        policy = load_policy(args.checkpoint, args.step, compute_dtype=args.compute_dtype)
+        from dem_jax.training.checkpointing import CheckpointError
+        try:
+            policy = load_policy(args.checkpoint, args.step, compute_dtype=args.compute_dtype)
+        except CheckpointError as e:
+            sys.exit(f"evaluate.py: --checkpoint {args.checkpoint}: {e}")
         out = Path(args.out or Path(args.checkpoint) / "eval")
     elif args.random_init:
         from dem_jax.evaluation.checkpoint import random_init_policy

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from dem_jax.evaluation import Rollout, load_policy, make_training_evaluator
-from dem_jax.training.checkpointing import Checkpointer
+from dem_jax.training.checkpointing import Checkpointer, CheckpointError
 from dem_jax.training.config_loader import config_to_json_dict, load_config
 from dem_jax.training.model import build_train_model
 from test_evaluate_rollout import TASK, CounterEnv, _cache_with
@@ -69,6 +69,21 @@ def test_loaded_policy_runs_inside_the_rollout(run):
     np.testing.assert_array_equal(out["success"], [True, False])
     np.testing.assert_array_equal(out["length"], [1, 5])
     assert ro.replan == 2 and len(out["policy_ms"]) == 3
+
+
+def test_missing_checkpoint_or_step_is_a_clear_error(run, tmp_path):
+    import evaluate as cli
+    _, _, workdir = run
+    assert load_policy(workdir, step=3).chunk == 4
+    with pytest.raises(CheckpointError, match=r"no checkpoint of step 7 .*saved steps: \[3\]"):
+        load_policy(workdir, step=7)
+    with pytest.raises(SystemExit, match=r"^evaluate.py: --checkpoint .*: no checkpoint of step 7 .*\[3\]$"):
+        cli.main(["--checkpoint", str(workdir), "--step", "7"])
+    with pytest.raises(SystemExit, match="no checkpoint directory at"):
+        cli.main(["--checkpoint", str(tmp_path / "never_trained")])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="no checkpoints in"):
+        cli.main(["--checkpoint", str(tmp_path / "empty")])
 
 
 def test_training_evaluator_takes_params_per_call(run):

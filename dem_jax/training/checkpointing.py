@@ -136,6 +136,7 @@ def restore_params(path: str | Path, step: int | None = None, target=None) -> tu
 
     The optimizer state is never read. ``step`` defaults to the latest; ``target`` (optional abstract or
     concrete params tree) fixes dtypes/shardings, else arrays are restored as saved on the default device.
+    Raises :class:`CheckpointError` for a missing directory, one without checkpoints, or a ``step`` not saved.
     """
     path = Path(path).absolute()
     if (path / "checkpoints").is_dir():
@@ -144,9 +145,12 @@ def restore_params(path: str | Path, step: int | None = None, target=None) -> tu
         raise CheckpointError(f"no checkpoint directory at {path}")
     mngr = ocp.CheckpointManager(path, item_names=ITEMS,
                                  options=ocp.CheckpointManagerOptions(read_only=True))
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-        raise CheckpointError(f"no checkpoints in {path}")
+    saved = sorted(mngr.all_steps())
+    if not saved or (step is not None and step not in saved):
+        mngr.close()
+        raise CheckpointError(f"no checkpoint of step {step} in {path}; saved steps: {saved}" if saved
+                              else f"no checkpoints in {path}")
+    step = saved[-1] if step is None else step
     params_arg = ocp.args.StandardRestore(_abstract(target)) if target is not None else ocp.args.StandardRestore()
     out = mngr.restore(step, args=ocp.args.Composite(params=params_arg, norm_stats=ocp.args.JsonRestore(),
                                                      config=ocp.args.JsonRestore()))
