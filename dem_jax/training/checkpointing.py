@@ -145,14 +145,15 @@ def restore_params(path: str | Path, step: int | None = None, target=None) -> tu
         raise CheckpointError(f"no checkpoint directory at {path}")
     mngr = ocp.CheckpointManager(path, item_names=ITEMS,
                                  options=ocp.CheckpointManagerOptions(read_only=True))
-    saved = sorted(mngr.all_steps())
-    if not saved or (step is not None and step not in saved):
+    try:
+        saved = sorted(mngr.all_steps())
+        if not saved:
+            raise CheckpointError(f"no checkpoints in {path}")
+        if step is not None and step not in saved:
+            raise CheckpointError(f"no checkpoint of step {step} in {path}; saved steps: {saved}")
+        params_arg = ocp.args.StandardRestore(_abstract(target)) if target is not None else ocp.args.StandardRestore()
+        out = mngr.restore(saved[-1] if step is None else step, args=ocp.args.Composite(
+            params=params_arg, norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore()))
+    finally:
         mngr.close()
-        raise CheckpointError(f"no checkpoint of step {step} in {path}; saved steps: {saved}" if saved
-                              else f"no checkpoints in {path}")
-    step = saved[-1] if step is None else step
-    params_arg = ocp.args.StandardRestore(_abstract(target)) if target is not None else ocp.args.StandardRestore()
-    out = mngr.restore(step, args=ocp.args.Composite(params=params_arg, norm_stats=ocp.args.JsonRestore(),
-                                                     config=ocp.args.JsonRestore()))
-    mngr.close()
     return out["params"], out["norm_stats"], out["config"]
