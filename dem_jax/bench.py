@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax.argtypes import int_at_least, int_list
+
 from dem_jax.policy import Policy, PolicyConfig
 from dem_jax.vision.convnext import DEPTHWISE_IMPLS, DOWNSAMPLE_IMPLS
 
@@ -211,9 +213,9 @@ def main(argv=None) -> int:
     lat = sub.add_parser("latency", help="Table II protocol: batch-1 policy-call latency")
     lat.add_argument("--config", choices=("auto", "small", "full"), default="auto",
                      help="auto: full on an accelerator, small on CPU")
-    lat.add_argument("--batch", default="1", help="batch size or comma list (e.g. 8,32,128)")
-    lat.add_argument("--warmup", type=int, default=100)
-    lat.add_argument("--iters", type=int, default=300)
+    lat.add_argument("--batch", type=int_list(1), default="1", help="batch size or comma list (e.g. 8,32,128)")
+    lat.add_argument("--warmup", type=int_at_least(0), default=100)
+    lat.add_argument("--iters", type=int_at_least(1), default=300)
     lat.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     lat.add_argument("--vocab", default=None, help="WordPiece vocab.txt (default: MiniLM's)")
     lat.add_argument("--depthwise", choices=DEPTHWISE_IMPLS, default="taps",
@@ -230,9 +232,7 @@ def main(argv=None) -> int:
     lat.add_argument("--rows", choices=("both", "cached", "per-step"), default="both", help="which rows to time")
     lat.add_argument("--json", default="latency.json", help="output JSON path")
     args = ap.parse_args(argv)
-    if args.iters < 1 or args.warmup < 0:
-        ap.error("--iters must be >= 1 and --warmup >= 0")
-    batches = tuple(int(x) for x in args.batch.split(",") if x)
+    batches = args.batch
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     config = args.config if args.config != "auto" else ("small" if dev.platform == "cpu" else "full")

@@ -27,6 +27,8 @@ import dem_jax  # noqa: F401  (XLA flags before jax)
 import jax
 import numpy as np
 
+from dem_jax.argtypes import int_at_least
+
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*op_name=\"([^\"]*)\"")
 _SUFFIX = re.compile(r"[.]\d+$")
 _KSUFFIX = re.compile(r"_(\d+)$")
@@ -177,19 +179,17 @@ def table(s: dict, top: int = 25) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m dem_jax.profiling", description=__doc__.split("\n")[0])
     ap.add_argument("--config", choices=("auto", "small", "full"), default="auto")
-    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--batch", type=int_at_least(1), default=1)
     ap.add_argument("--per-step", action="store_true", help="language encoder inside the call")
-    ap.add_argument("--calls", type=int, default=20, help="traced calls")
-    ap.add_argument("--warmup", type=int, default=20)
-    ap.add_argument("--depth", type=int, default=6, help="name-stack parts kept per row")
+    ap.add_argument("--calls", type=int_at_least(1), default=20, help="traced calls")
+    ap.add_argument("--warmup", type=int_at_least(0), default=20)
+    ap.add_argument("--depth", type=int_at_least(1), default=6, help="name-stack parts kept per row")
     ap.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     ap.add_argument("--variant", default="taps",
                     help="the bench variant, e.g. taps, taps+packed, pallas+packedsmall "
                          "(see dem_jax.bench.parse_variant)")
     ap.add_argument("--out", required=True, help="trace + summary directory")
     a = ap.parse_args(argv)
-    if a.calls < 1 or a.batch < 1:
-        ap.error("--calls and --batch must be >= 1")
     from dem_jax.bench import parse_variant
     try:
         v = parse_variant(a.variant)

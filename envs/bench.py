@@ -15,6 +15,8 @@ import envs  # noqa: F401  (configures XLA before jax)
 import jax
 import jax.numpy as jnp
 
+from dem_jax.argtypes import int_at_least, task_names
+
 
 def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int = 8, impl: str | None = None,
           physics_only: bool = False) -> dict:
@@ -47,16 +49,20 @@ def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int
                 repeat_max_abs_dqpos=dq)
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task", default="OpenDrawer")
-    p.add_argument("--worlds", type=int, default=16)
-    p.add_argument("--resolution", type=int, default=64)
-    p.add_argument("--steps", type=int, default=48)
+    p.add_argument("--worlds", type=int_at_least(1), default=16)
+    p.add_argument("--resolution", type=int_at_least(8), default=64, help="camera resolution S (S x S px)")
+    p.add_argument("--steps", type=int_at_least(1), default=48, help="timed control steps per pass")
     p.add_argument("--impl", choices=("jax", "warp"), default=None,
                    help="MJX physics implementation (default: envs.registry.default_impl(): $DEM_JAX_MJX_IMPL or jax)")
     p.add_argument("--physics-only", action="store_true", help="no cameras (skips the rendering row)")
-    a = p.parse_args()
+    a = p.parse_args(argv)
+    try:
+        (a.task,) = task_names([a.task], envs.TASKS)
+    except ValueError as e:
+        p.error(str(e))
     r = bench(a.task, a.worlds, a.resolution, a.steps, impl=a.impl, physics_only=a.physics_only)
     w = r["worlds"]
     dev = jax.devices()[0]

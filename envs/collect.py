@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dem_jax.argtypes import float_at_least, int_at_least, task_names
 from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
 from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
 from dem_jax.data.writer import DatasetWriter, kitchen_features
@@ -182,33 +183,32 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
-    p.add_argument("--episodes", type=int, default=500, help="successful episodes per task")
+    p.add_argument("--episodes", type=int_at_least(1), default=500, help="successful episodes per task")
     p.add_argument("--out", default="data/kitchen", help="output root (one dataset per task)")
-    p.add_argument("--resolution", type=int, default=64, help="camera resolution S (S x S)")
-    p.add_argument("--num-worlds", type=int, default=16, help="worlds per batch")
+    p.add_argument("--resolution", type=int_at_least(8), default=64, help="camera resolution S (S x S)")
+    p.add_argument("--num-worlds", type=int_at_least(1), default=16, help="worlds per batch")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--crf", type=int, default=10, help="H.264 constant rate factor (lower = better)")
+    p.add_argument("--crf", type=int_at_least(0, 51), default=10,
+                   help="H.264 constant rate factor, 0-51 (lower = better)")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
                    help="auto: yuv444p below 128 px (chroma subsampling costs small renders "
                         "~5 dB PSNR), else yuv420p (the Kitchen-Demos format; 2x faster decode)")
-    p.add_argument("--max-batches", type=int, default=None, help="stop each task after N batches")
-    p.add_argument("--patience", type=float, default=2.0,
+    p.add_argument("--max-batches", type=int_at_least(1), default=None, help="stop each task after N batches")
+    p.add_argument("--patience", type=float_at_least(0.0), default=2.0,
                    help="drop the last quarter of a batch's worlds once they run longer than this "
                         "factor x the batch's longest kept episode (0: run all to the horizon)")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=int_at_least(1), default=1,
                    help="tasks collected at once in threads (their compiles overlap; same episodes)")
     args = p.parse_args(argv)
-    if args.workers < 1:
-        p.error(f"--workers must be >= 1, got {args.workers}")
 
     import jax
 
     import envs
 
-    names = list(envs.TASKS) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",")]
-    unknown = [t for t in names if t not in envs.TASKS]
-    if unknown:
-        p.error(f"unknown tasks {unknown}; known: {sorted(envs.TASKS)}")
+    try:
+        names = task_names(args.tasks, envs.TASKS)
+    except ValueError as e:
+        p.error(str(e))
     t0 = time.time()
     stop = threading.Event()
 

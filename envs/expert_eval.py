@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+from dem_jax.argtypes import int_at_least, task_names
+
 
 def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | None = None) -> dict:
     """Expert success over ``seeds`` kitchens, run as batches of ``batch`` worlds (default: one batch).
@@ -49,17 +51,24 @@ def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | 
                 nan=nan, steps=used, seconds=time.time() - t0)
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--tasks", default=",".join(sorted(envs.TASKS)))
-    p.add_argument("--seeds", type=int, default=200)
-    p.add_argument("--max-steps", type=int, default=400)
+    p.add_argument("--tasks", default=",".join(sorted(envs.TASKS)),
+                   help="comma-separated task names (default: every implemented task) or 'all'")
+    p.add_argument("--seeds", type=int_at_least(1), default=208, help="kitchens per task (13 batches of 16)")
+    p.add_argument("--max-steps", type=int_at_least(1), default=400, help="cap on control steps per batch")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch", type=int, default=16, help="worlds per batch (seeds must be a multiple)")
-    a = p.parse_args()
+    p.add_argument("--batch", type=int_at_least(1), default=16, help="worlds per batch (seeds must be a multiple)")
+    a = p.parse_args(argv)
+    try:
+        tasks = task_names(a.tasks, envs.TASKS)
+    except ValueError as e:
+        p.error(str(e))
+    if a.seeds % min(a.batch, a.seeds):
+        p.error(f"--seeds {a.seeds} must be a multiple of --batch {a.batch}")
     print("| task | category | worlds | expert success | success at reset | NaN | steps | s |")
     print("|---|---|---|---|---|---|---|---|")
-    for t in a.tasks.split(","):
+    for t in tasks:
         r = evaluate(t, a.seeds, a.max_steps, a.seed, a.batch)
         print(f"| {t} | {envs.TASKS[t].category} | {r['n']} | {r['success']:.3f} | "
               f"{r['success_at_reset']:.3f} | {r['nan']} | {r['steps']} | {r['seconds']:.0f} |",

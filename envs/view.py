@@ -13,6 +13,8 @@ import imageio.v3 as iio
 import jax
 import numpy as np
 
+from dem_jax.argtypes import int_at_least, task_names
+
 
 def rollout_video(task: str, seed: int, out: str, resolution: int = 128, max_steps: int = 300,
                   tail: int = 10) -> dict:
@@ -45,16 +47,21 @@ def kitchen_grid(out: str, seed: int, resolution: int = 128, n: int = 8) -> None
     imageio.imwrite(out, np.concatenate(rows, axis=0))
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out")
     p.add_argument("--grid")
-    p.add_argument("--resolution", type=int, default=128)
-    a = p.parse_args()
+    p.add_argument("--resolution", type=int_at_least(8), default=128, help="camera resolution S (S x S px)")
+    a = p.parse_args(argv)
     if not (a.task and a.out) and not a.grid:
         p.error("give --task and --out, and/or --grid")
+    if a.task:
+        try:
+            (a.task,) = task_names([a.task], envs.TASKS)
+        except ValueError as e:
+            p.error(str(e))
     if a.task and a.out:
         print(rollout_video(a.task, a.seed, a.out, a.resolution))
     if a.grid:

@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from dem_jax.argtypes import float_at_least, int_at_least
 from dem_jax.data.loader import DataLoader
 from dem_jax.data.synthetic import make_synthetic_dataset
 
@@ -36,15 +37,16 @@ def bench(root: Path, size: int, workers: int, batch: int, horizon: int, epochs:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--size", type=int, default=64, help="stored frame size")
-    p.add_argument("--image-size", type=int, default=None, help="loader output size (default: --size)")
-    p.add_argument("--workers", type=int, nargs="+", default=[2])
-    p.add_argument("--episodes", type=int, default=24)
-    p.add_argument("--length", type=int, default=120)
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--horizon", type=int, default=16)
-    p.add_argument("--epochs", type=float, default=1.0)
-    p.add_argument("--shard-episodes", type=int, default=None, help="default: sized by cache_gb")
+    p.add_argument("--size", type=int_at_least(8), default=64, help="stored frame size (px)")
+    p.add_argument("--image-size", type=int_at_least(8), default=None, help="loader output size (default: --size)")
+    p.add_argument("--workers", type=int_at_least(1), nargs="+", default=[2],
+                   help="loader worker counts, timed in turn")
+    p.add_argument("--episodes", type=int_at_least(1), default=24)
+    p.add_argument("--length", type=int_at_least(1), default=120, help="frames per episode")
+    p.add_argument("--batch", type=int_at_least(1), default=64)
+    p.add_argument("--horizon", type=int_at_least(1), default=16)
+    p.add_argument("--epochs", type=float_at_least(0.0, strict=True), default=1.0)
+    p.add_argument("--shard-episodes", type=int_at_least(1), default=None, help="default: sized by cache_gb")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
                    help="auto: what envs.collect writes (yuv444p below 128 px, else yuv420p)")
     args = p.parse_args(argv)

@@ -18,6 +18,7 @@ import sys
 import time
 
 import dem_jax  # noqa: F401  (XLA flags first)
+from dem_jax.argtypes import int_at_least, task_names
 
 
 def _host_mb() -> tuple[float, float]:
@@ -44,12 +45,12 @@ def tiny_policy(image_size: int, seed: int = 0):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", default="OpenDrawer,NavigateKitchen")
-    p.add_argument("--episodes", type=int, default=16)
-    p.add_argument("--num-envs", type=int, default=16)
-    p.add_argument("--resolution", type=int, default=64)
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--replan", type=int, default=None)
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--episodes", type=int_at_least(1), default=16)
+    p.add_argument("--num-envs", type=int_at_least(1), default=16)
+    p.add_argument("--resolution", type=int_at_least(8), default=64)
+    p.add_argument("--max-steps", type=int_at_least(1), default=None)
+    p.add_argument("--replan", type=int_at_least(1), default=None)
+    p.add_argument("--repeats", type=int_at_least(1), default=5)
     p.add_argument("--out", default=None, help="write the first repeat's results.json / results.md here")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--checkpoint", default=None)
@@ -57,12 +58,19 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     import jax
-    from dem_jax.evaluation import Evaluator, load_policy
 
-    if args.policy:
-        policy = args.policy
-    else:
-        policy = load_policy(args.checkpoint) if args.checkpoint else tiny_policy(args.resolution)[0]
+    import envs
+    from dem_jax.evaluation import Evaluator, load_policy
+    from dem_jax.training.checkpointing import CheckpointError
+
+    try:
+        task_names(args.tasks, envs.TASKS)
+        if args.policy:
+            policy = args.policy
+        else:
+            policy = load_policy(args.checkpoint) if args.checkpoint else tiny_policy(args.resolution)[0]
+    except (ValueError, CheckpointError) as e:
+        p.error(str(e))
 
     def make_params(i):  # fresh params per repeat, as a training hook sees them
         if args.policy:

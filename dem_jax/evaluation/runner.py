@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax.argtypes import task_names
 from dem_jax.evaluation import report
 from dem_jax.evaluation.policies import REFERENCE_POLICIES, PolicyFn, reference_policy
 from dem_jax.evaluation.rollout import Rollout
@@ -65,21 +66,6 @@ class EvalCache:
         if key not in self.rollouts:
             self.rollouts[key] = Rollout(env, policy, **options)
         return self.rollouts[key]
-
-
-def resolve_tasks(tasks: str | Sequence[str]) -> list[str]:
-    """``"all"`` (every implemented task, registry order), a comma-separated string or a list of names."""
-    import envs
-    if isinstance(tasks, str):
-        names = list(envs.TASKS) if tasks == "all" else [t.strip() for t in tasks.split(",") if t.strip()]
-    else:
-        names = list(tasks)
-    if not names:
-        raise ValueError("no tasks given")
-    unknown = [t for t in names if t not in envs.TASKS]
-    if unknown:
-        raise ValueError(f"unknown or unimplemented tasks {unknown}; implemented: {sorted(envs.TASKS)}")
-    return names
 
 
 def eval_instructions(task: str, templated: Sequence[str], seed: int, batch: int) -> list[str]:
@@ -128,7 +114,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         raise ValueError("video_episodes > 0 needs video_dir")
     if compile_workers < 1:
         raise ValueError(f"compile_workers={compile_workers} must be >= 1")
-    names = resolve_tasks(tasks)
+    names = task_names(tasks, envs.TASKS)
     cache = cache if cache is not None else EvalCache()
     n = min(num_envs, episodes)
     batches = math.ceil(episodes / n)

@@ -12,6 +12,8 @@ import json
 import sys
 import time
 
+from dem_jax.argtypes import int_at_least
+
 
 def run_bench(config, steps: int = 10, warmup: int = 2) -> dict:
     """Time ``steps`` train steps after ``warmup`` (the first includes compilation). Returns the numbers."""
@@ -55,8 +57,8 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="config[:variant], e.g. dem.py:tiny")
-    p.add_argument("--steps", type=int, default=10, help="timed steps")
-    p.add_argument("--warmup", type=int, default=2, help="untimed steps (the first compiles)")
+    p.add_argument("--steps", type=int_at_least(1), default=10, help="timed steps")
+    p.add_argument("--warmup", type=int_at_least(1), default=2, help="untimed steps (the first compiles)")
     p.add_argument("--json", default="", help="also write the result to this JSON file")
     known, rest = p.parse_known_args(argv)
     overrides = []
@@ -73,7 +75,7 @@ def main(argv=None) -> int:
     with config.unlocked():
         config.log.progress = False
     result = {"config": known.config, "overrides": overrides,
-              **run_bench(config, steps=known.steps, warmup=max(1, known.warmup))}
+              **run_bench(config, steps=known.steps, warmup=known.warmup)}
     print(json.dumps(result, indent=1))
     if known.json:
         with open(known.json, "w") as f:

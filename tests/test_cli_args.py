@@ -1,0 +1,71 @@
+"""Every command-line tool rejects bad numbers and task names with one usage line (exit 2), before any work."""
+from __future__ import annotations
+
+import argparse
+import importlib
+
+import pytest
+
+from dem_jax.argtypes import float_at_least, int_at_least, int_list, task_names
+
+BAD = [  # (module, argv, text the usage error must contain)
+    ("envs.bench", ["--worlds", "0"], "argument --worlds: must be >= 1, got 0"),
+    ("envs.bench", ["--steps", "-1"], "argument --steps: must be >= 1, got -1"),
+    ("envs.bench", ["--resolution", "4"], "argument --resolution: must be >= 8, got 4"),
+    ("envs.bench", ["--task", "Nope"], "unknown or unimplemented tasks ['Nope']"),
+    ("envs.view", ["--task", "CloseFridge", "--out", "x.mp4"], "unknown or unimplemented tasks ['CloseFridge']"),
+    ("envs.view", ["--grid", "g.png", "--resolution", "0"], "argument --resolution: must be >= 8, got 0"),
+    ("envs.expert_eval", ["--batch", "0"], "argument --batch: must be >= 1, got 0"),
+    ("envs.expert_eval", ["--seeds", "20", "--batch", "16"], "--seeds 20 must be a multiple of --batch 16"),
+    ("envs.expert_eval", ["--tasks", "OpenDrawer,Nope"], "unknown or unimplemented tasks ['Nope']"),
+    ("envs.collect", ["--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
+    ("envs.collect", ["--num-worlds", "x"], "argument --num-worlds: must be an integer, got 'x'"),
+    ("envs.collect", ["--crf", "52"], "argument --crf: must be in [0, 51], got 52"),
+    ("envs.collect", ["--patience", "-1"], "argument --patience: must be a finite number >= 0.0, got -1"),
+    ("envs.collect", ["--workers", "0"], "argument --workers: must be >= 1, got 0"),
+    ("envs.collect", ["--tasks", "Nope", "--out", "unused"], "unknown or unimplemented tasks ['Nope']"),
+    ("dem_jax.bench", ["latency", "--batch", "8,0"], "argument --batch: must be >= 1, got 0"),
+    ("dem_jax.bench", ["latency", "--batch", ","], "argument --batch: must be a comma-separated list"),
+    ("dem_jax.bench", ["latency", "--iters", "0"], "argument --iters: must be >= 1, got 0"),
+    ("dem_jax.profiling", ["--out", "p", "--calls", "0"], "argument --calls: must be >= 1, got 0"),
+    ("dem_jax.training.bench", ["--config", "dem.py:tiny", "--steps", "0"], "argument --steps: must be >= 1"),
+    ("dem_jax.data.bench", ["--epochs", "0"], "argument --epochs: must be a finite number > 0.0, got 0"),
+    ("dem_jax.data.bench", ["--workers", "2", "0"], "argument --workers: must be >= 1, got 0"),
+    ("dem_jax.evaluation.bench", ["--num-envs", "0"], "argument --num-envs: must be >= 1, got 0"),
+    ("dem_jax.evaluation.bench", ["--tasks", "Nope", "--policy", "zero"], "unknown or unimplemented tasks"),
+]
+
+
+@pytest.mark.parametrize("module,argv,message", BAD, ids=[f"{m}:{' '.join(a)}" for m, a, _ in BAD])
+def test_bad_arguments_are_one_usage_line(module, argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []  # nothing was written
+
+
+def test_argtypes_parse_and_reject():
+    assert int_at_least(1)("3") == 3 and int_at_least(0, 51)("51") == 51
+    assert int_list(1)(" 8, 32,128 ") == (8, 32, 128)
+    assert float_at_least(0.0)("0") == 0.0 and float_at_least(0.0, strict=True)("0.5") == 0.5
+    for parse, text in [(int_at_least(1), "0"), (int_at_least(1), "1.5"), (int_at_least(0, 51), "52"),
+                        (int_list(1), ""), (int_list(1), "8,x"), (float_at_least(0.0), "nan"),
+                        (float_at_least(0.0), "inf"), (float_at_least(0.0, strict=True), "0")]:
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse(text)
+
+
+def test_task_names():
+    known = ["OpenDrawer", "TurnOffStove", "NavigateKitchen"]
+    assert task_names("all", known) == known
+    assert task_names(" OpenDrawer , TurnOffStove ", known) == ["OpenDrawer", "TurnOffStove"]
+    assert task_names(["NavigateKitchen"], known) == ["NavigateKitchen"]
+    with pytest.raises(ValueError, match="no tasks given"):
+        task_names(" , ", known)
+    with pytest.raises(ValueError, match=r"unknown or unimplemented tasks \['CloseFridge', 'Nope'\]"):
+        task_names("OpenDrawer,CloseFridge,Nope", known)
