@@ -14,6 +14,7 @@ import time
 import jax
 import numpy as np
 
+from dem_jax.argtypes import int_at_least
 from dem_jax.bench import INSTRUCTION, bench_policy
 
 
@@ -31,8 +32,8 @@ def host_ms(fn, calls: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", choices=("full", "small"), default="full", help="config of the cached row")
-    ap.add_argument("--calls", type=int, default=20, help="calls per median")
-    ap.add_argument("--repeats", type=int, default=3, help="medians per row")
+    ap.add_argument("--calls", type=int_at_least(1), default=20, help="calls per median")
+    ap.add_argument("--repeats", type=int_at_least(1), default=3, help="medians per row")
     args = ap.parse_args()
     print(f"device {jax.devices()[0]}")
     for per_step, name in ((False, args.config), (True, "small")):
