@@ -28,9 +28,12 @@ def main(argv):
     spec = next((a.split("=", 1)[1] if a.startswith("--config=") else sys.argv[i + 1]
                  for i, a in enumerate(sys.argv) if a == "--config" or a.startswith("--config=")), "dem.py")
     workdir = _WORKDIR.value or workdir_default(spec)
+    if _STOP_AFTER.value is not None and _STOP_AFTER.value < 1:
+        sys.exit(f"train.py: --stop_after must be >= 1, got {_STOP_AFTER.value}")
+    from dem_jax.data.errors import DatasetError
     try:
         summary = trainer.train(_CONFIG.value, workdir, overwrite=_OVERWRITE.value, stop_after=_STOP_AFTER.value)
-    except trainer.NonFiniteError as e:
+    except (trainer.NonFiniteError, trainer.ConfigError, DatasetError) as e:
         sys.exit(f"train.py: {e}")
     losses = summary["losses"]
     if losses:

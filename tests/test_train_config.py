@@ -1,4 +1,4 @@
-"""Config resolution, variants, overrides, unknown-key errors and the ablation configs."""
+"""Config resolution, variants, overrides, unknown-key and out-of-range errors and the ablation configs."""
 import re
 import subprocess
 import sys
@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from dem_jax.training.config_check import ConfigError, check_config
 from dem_jax.training.config_loader import (ConfigKeyError, REPO_ROOT, load_config, prepare_argv,
                                             resolve_config_path)
 
@@ -86,3 +87,49 @@ def test_every_dem_config_field_is_commented():
     lines = body.splitlines()
     uncommented = [ln for ln in uncommented if not lines[lines.index(ln) - 1].strip().startswith("#")]
     assert not uncommented, uncommented
+
+
+@pytest.mark.parametrize("spec", ["dem.py", "dem.py:tiny", "dem.py:test", "dem.py:synthetic", "dem.py:mid"]
+                         + [f"ablations/{n}.py" for n in ABLATIONS])
+def test_every_shipped_config_passes_the_range_checks(spec):
+    check_config(load_config(spec))
+
+
+def test_range_checks_name_every_bad_field():
+    with pytest.raises(ConfigError) as e:
+        check_config(load_config("dem.py:test", ["batch_size=0", "optim.b2=1.0", "model.dispersive_tau=0.0",
+                                                 "model.replan_every=9", "data.chunk=4"]))
+    msg = str(e.value)
+    for part in ["config.batch_size=0 must be >= 1", "config.optim.b2=1.0 must be in [0, 1)",
+                 "config.model.dispersive_tau=0.0 must be > 0", "config.model.replan_every=9 must be <= "
+                 "config.data.chunk=4"]:
+        assert part in msg, msg
+    import ml_collections
+    check_config(ml_collections.ConfigDict({"model": {"vision_out_stage": "final"}}))  # a word it also takes
+    with pytest.raises(ConfigError, match=r"config.model.vision_out_stage='last' must be a finite number or one of \['final'\]"):
+        check_config(ml_collections.ConfigDict({"model": {"vision_out_stage": "last"}}))
+
+
+def test_bad_config_touches_nothing_and_builder_errors_are_config_errors(tmp_path):
+    from dem_jax.training.trainer import setup, train
+    (tmp_path / "checkpoints" / "3").mkdir(parents=True)
+    (tmp_path / "metrics.jsonl").write_text("{}\n")
+    with pytest.raises(ConfigError, match="config.total_steps=0"):
+        train(load_config("dem.py:test", ["total_steps=0"]), tmp_path, overwrite=True)
+    assert (tmp_path / "checkpoints" / "3").is_dir() and (tmp_path / "metrics.jsonl").exists()
+    with pytest.raises(ConfigError, match="unknown model.head 'foo'"):
+        setup(load_config("dem.py:test", ["model.head=foo"]))
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--config.optim.head_lr=-1"], "train.py: config.optim.head_lr=-1.0 must be >= 0"),
+    (["--config.model.head=foo"], "train.py: unknown model.head 'foo'"),
+    (["--stop_after=0"], "train.py: --stop_after must be >= 1, got 0"),
+])
+def test_cli_bad_value_is_one_line(args, message, tmp_path):
+    r = subprocess.run([sys.executable, str(REPO_ROOT / "train.py"), "--config", "dem.py:test",
+                        "--workdir", str(tmp_path / "w"), *args], capture_output=True, text=True, cwd=REPO_ROOT,
+                       timeout=300)
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(message), r.stderr
+    assert "Traceback" not in r.stderr

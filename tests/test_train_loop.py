@@ -83,3 +83,8 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypa
     assert "loss" in str(e.value) and "step 5" in str(e.value)
     params, _, _ = restore_params(tmp_path)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(params))
+
+
+def test_non_finite_message_without_a_checkpoint():
+    assert str(NonFiniteError(4, "loss", float("nan"), None)).endswith("training stopped, no checkpoint was saved yet")
+    assert str(NonFiniteError(5, "loss", float("nan"), 3)).endswith("the last good checkpoint is step 3")

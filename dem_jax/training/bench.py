@@ -74,8 +74,12 @@ def main(argv=None) -> int:
         p.error(str(e))
     with config.unlocked():
         config.log.progress = False
-    result = {"config": known.config, "overrides": overrides,
-              **run_bench(config, steps=known.steps, warmup=known.warmup)}
+    from dem_jax.training.config_check import ConfigError
+    try:
+        result = {"config": known.config, "overrides": overrides,
+                  **run_bench(config, steps=known.steps, warmup=known.warmup)}
+    except ConfigError as e:
+        p.error(str(e))
     print(json.dumps(result, indent=1))
     if known.json:
         with open(known.json, "w") as f:

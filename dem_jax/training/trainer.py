@@ -16,7 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from dem_jax.data.errors import DatasetError
 from dem_jax.training import checkpointing, sharding
+from dem_jax.training.config_check import ConfigError, check_config
 from dem_jax.training.config_loader import config_to_json_dict
 from dem_jax.training.data import make_data
 from dem_jax.training.logging import RunLogger, make_eval_hook
@@ -29,8 +31,8 @@ class NonFiniteError(FloatingPointError):
 
     def __init__(self, step: int, metric: str, value: float, last_good: int | None):
         self.step, self.metric, self.value, self.last_good = step, metric, value, last_good
-        super().__init__(f"non-finite {metric}={value} at step {step}; training stopped, the last good "
-                         f"checkpoint is step {last_good}")
+        kept = "no checkpoint was saved yet" if last_good is None else f"the last good checkpoint is step {last_good}"
+        super().__init__(f"non-finite {metric}={value} at step {step}; training stopped, {kept}")
 
 
 def make_train_step(loss_fn, tx, mesh, param_sh, opt_sh, consts_sh):
@@ -63,15 +65,25 @@ def first_non_finite(metrics: dict) -> tuple[str, float] | None:
 
 
 def setup(config, workdir: str | Path | None = None):
-    """Build mesh, data, model, optimizer and placed state (no checkpoint I/O). Returns a dict of parts."""
+    """Build mesh, data, model, optimizer and placed state (no checkpoint I/O). Returns a dict of parts.
+
+    Raises :class:`ConfigError` for a config out of range or one the builders reject (their ValueError:
+    an unknown head / dtype / source, a batch the devices do not divide, an image size off the stride).
+    """
+    check_config(config)
     sharding.maybe_initialize_distributed()
-    mesh = sharding.make_mesh(config.sharding.fsdp_devices)
-    per_process = sharding.check_batch_size(config.batch_size, mesh)
-    source, stats, instructions, task_names = make_data(config, per_process, workdir)
-    rng = jax.random.key(config.seed)
-    k_init, k_train = jax.random.split(rng)
-    model = build_train_model(config, stats, instructions, k_init, task_names=task_names)
-    tx = make_optimizer(config.optim, model.labels, config.total_steps)
+    try:
+        mesh = sharding.make_mesh(config.sharding.fsdp_devices)
+        per_process = sharding.check_batch_size(config.batch_size, mesh)
+        source, stats, instructions, task_names = make_data(config, per_process, workdir)
+        rng = jax.random.key(config.seed)
+        k_init, k_train = jax.random.split(rng)
+        model = build_train_model(config, stats, instructions, k_init, task_names=task_names)
+        tx = make_optimizer(config.optim, model.labels, config.total_steps)
+    except (ConfigError, DatasetError):  # DatasetError names the file and field itself
+        raise
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
     param_sh = sharding.param_shardings(model.params, mesh, config.sharding.fsdp_min_mb)
     params = jax.device_put(model.params, param_sh)
     opt_shapes = jax.eval_shape(tx.init, params)
@@ -91,10 +103,12 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
     (used to test interruption). ``config.max_minutes`` > 0 stops the same way (checkpoint, then return)
     at the first step that ends that many minutes after the loop started (compile included).
     Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
-    Raises :class:`NonFiniteError` on a non-finite metric (pending saves are finished first).
+    Raises :class:`NonFiniteError` on a non-finite metric (pending saves are finished first) and
+    :class:`ConfigError` for a bad config (before the workdir is touched when the range checks catch it).
     Logged metrics also carry ``data_wait_ms``: the mean host time per step spent waiting for the data
     source (and its transfer) since the previous log (near 0 when the loader keeps up).
     """
+    check_config(config)  # before the overwrite below deletes anything
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
     workdir = Path(workdir)
     ckpt_dir = workdir / "checkpoints"
