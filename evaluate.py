@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import dem_jax  # noqa: F401  (XLA flags before jax starts)
+from dem_jax.argtypes import int_at_least
 
 
 def parse_args(argv=None):
@@ -31,9 +32,9 @@ def parse_args(argv=None):
                           "architecture in the closed loop; its actions are untrained")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override for --random-init (repeatable), e.g. model.language_checkpoint=random")
-    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    p.add_argument("--step", type=int_at_least(0), default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--tasks", default="all", help="'all' (implemented tasks) or comma-separated names")
-    p.add_argument("--compile-workers", type=int, default=1,
+    p.add_argument("--compile-workers", type=int_at_least(1), default=1,
                    help="XLA compiles run at once (> 1: every task's program is lowered first and compiled in "
                         "threads while earlier tasks roll out; same results)")
     p.add_argument("--one-program", action="store_true",
@@ -43,17 +44,17 @@ def parse_args(argv=None):
                    help="vision + head (+ fine-tuned language) compute dtype of --checkpoint / --random-init, "
                         "their weights cast to it once (default: the config's model.vision_dtype / "
                         "model.head_dtype)")
-    p.add_argument("--episodes", type=int, default=100, help="episodes per task")
-    p.add_argument("--num-envs", type=int, default=256, help="parallel worlds per batch")
-    p.add_argument("--resolution", type=int, default=256, help="camera resolution S (S x S px)")
-    p.add_argument("--replan", type=int, default=None,
+    p.add_argument("--episodes", type=int_at_least(1), default=100, help="episodes per task")
+    p.add_argument("--num-envs", type=int_at_least(1), default=256, help="parallel worlds per batch")
+    p.add_argument("--resolution", type=int_at_least(8), default=256, help="camera resolution S (S x S px)")
+    p.add_argument("--replan", type=int_at_least(1), default=None,
                    help="actions executed per policy call (default: the checkpoint's model.replan_every, "
                         "8 for chunk 16; always 1 for single-action policies)")
-    p.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: task horizon)")
+    p.add_argument("--max-steps", type=int_at_least(1), default=None, help="cap on control steps (default: task horizon)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (resets, instructions, policy noise)")
     p.add_argument("--seed-offset", type=int, default=None,
                    help="layout seed offset (default: the evaluation range, dem_jax.evaluation.seeds)")
-    p.add_argument("--videos", type=int, default=2, help="MP4s of the first k episodes per task (0: none)")
+    p.add_argument("--videos", type=int_at_least(0), default=2, help="MP4s of the first k episodes per task (0: none)")
     p.add_argument("--no-time-policy", action="store_true", help="skip in-loop policy latency callbacks")
     p.add_argument("--out", default=None, help="output dir (default: <checkpoint>/eval or runs/eval_<policy>)")
     return p.parse_args(argv)

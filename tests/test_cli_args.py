@@ -31,6 +31,8 @@ BAD = [  # (module, argv, text the usage error must contain)
     ("dem_jax.training.bench", ["--config", "dem.py:tiny", "--steps", "0"], "argument --steps: must be >= 1"),
     ("dem_jax.data.bench", ["--epochs", "0"], "argument --epochs: must be a finite number > 0.0, got 0"),
     ("dem_jax.data.bench", ["--workers", "2", "0"], "argument --workers: must be >= 1, got 0"),
+    ("evaluate", ["--policy", "zero", "--videos", "-1"], "argument --videos: must be >= 0, got -1"),
+    ("evaluate", ["--policy", "zero", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
     ("dem_jax.evaluation.bench", ["--num-envs", "0"], "argument --num-envs: must be >= 1, got 0"),
     ("dem_jax.evaluation.bench", ["--tasks", "Nope", "--policy", "zero"], "unknown or unimplemented tasks"),
 ]
