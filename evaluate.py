@@ -8,7 +8,9 @@
 Every task's episodes run as batched rollouts inside one compiled ``lax.scan`` (physics, both cameras and
 the policy); instructions are held-out evaluation paraphrases; layouts come from the evaluation seed range
 (disjoint from the demonstrations'). Writes ``results.json`` / ``results.md`` and MP4s of the first
-``--videos`` episodes per task into ``--out``. See docs/evaluation.md.
+``--videos`` episodes per task into ``--out``, and each task's results as soon as it is done into
+``<out>/tasks/<Task>.json``: a re-run into the same ``--out`` with the same policy (params hash) and settings
+keeps those tasks and evaluates only the rest (``--overwrite`` re-runs all). See docs/evaluation.md.
 """
 from __future__ import annotations
 
@@ -57,13 +59,18 @@ def parse_args(argv=None):
     p.add_argument("--videos", type=int_at_least(0), default=2, help="MP4s of the first k episodes per task (0: none)")
     p.add_argument("--no-time-policy", action="store_true", help="skip in-loop policy latency callbacks")
     p.add_argument("--out", default=None, help="output dir (default: <checkpoint>/eval or runs/eval_<policy>)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="re-run every task, also those whose results <out>/tasks/<Task>.json has from a run with "
+                        "the same policy and settings (default: keep them)")
     return p.parse_args(argv)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     import envs
-    from dem_jax.evaluation import EVAL_SEED_OFFSET, evaluate, load_policy, to_markdown, write_reports
+    from dem_jax.argtypes import task_names
+    from dem_jax.evaluation import EVAL_SEED_OFFSET, PolicyFn, evaluate, load_policy, to_markdown, write_reports
+    from dem_jax.evaluation.resume import load_done, params_fingerprint, save_task, task_file
 
     if args.set and not args.random_init:
         sys.exit("evaluate.py: --set applies to --random-init only")
@@ -88,12 +95,32 @@ def main(argv=None) -> int:
         policy = args.policy
         out = Path(args.out or f"runs/eval_{args.policy}")
     try:
-        result = evaluate(policy, tasks=args.tasks, episodes=args.episodes, num_envs=args.num_envs,
+        names = task_names(args.tasks, envs.TASKS)
+    except ValueError as e:
+        sys.exit(f"evaluate.py: --tasks {args.tasks}: {e}")
+    seed_offset = EVAL_SEED_OFFSET if args.seed_offset is None else args.seed_offset
+    fn = policy if isinstance(policy, PolicyFn) else None
+    settings = {"policy": fn.name if fn else policy, "params": params_fingerprint(fn.params if fn else None),
+                "compute_dtype": args.compute_dtype, "episodes": args.episodes, "num_envs": args.num_envs,
+                "resolution": args.resolution, "replan": args.replan, "max_steps": args.max_steps,
+                "seed": args.seed, "seed_offset": seed_offset, "videos": args.videos,
+                "time_policy": not args.no_time_policy, "one_program": args.one_program,
+                "program_tasks": names if args.one_program else None}
+    done = {}
+    if not args.overwrite:
+        done, skipped = load_done(out, names, settings)
+        for task, why in skipped.items():
+            print(f"[eval] {task}: not reusing {task_file(out, task)}: {why}")
+        for task in done:
+            print(f"[eval] {task}: kept from {task_file(out, task)} (same policy and settings; --overwrite "
+                  "re-runs it)")
+    try:
+        result = evaluate(policy, tasks=names, episodes=args.episodes, num_envs=args.num_envs,
                           resolution=args.resolution, replan=args.replan, max_steps=args.max_steps,
-                          seed=args.seed, seed_offset=EVAL_SEED_OFFSET if args.seed_offset is None
-                          else args.seed_offset, video_dir=out / "videos" if args.videos else None,
+                          seed=args.seed, seed_offset=seed_offset, video_dir=out / "videos" if args.videos else None,
                           video_episodes=args.videos, time_policy=not args.no_time_policy,
-                          compile_workers=args.compile_workers, one_program=args.one_program)
+                          compile_workers=args.compile_workers, one_program=args.one_program, done=done,
+                          on_task=lambda task, entry: save_task(out, task, entry, settings))
     except ValueError as e:
         sys.exit(f"evaluate.py: {e}")
     paths = write_reports(result, out, envs.CATEGORIES)

@@ -104,16 +104,17 @@ def to_markdown(result: dict, categories: Mapping[str, Sequence[str]]) -> str:
 
 
 def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]]) -> dict:
-    """Write ``results.json`` and ``results.md`` into ``out_dir``; returns their paths."""
+    """Write ``results.json`` and ``results.md`` into ``out_dir`` (atomically); returns their paths."""
+    from dem_jax.data.lerobot import atomic_write_text
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "results.json", "markdown": out / "results.md"}
-    paths["json"].write_text(json.dumps(result, indent=1, default=_json_default) + "\n")
-    paths["markdown"].write_text(to_markdown(result, categories))
+    atomic_write_text(paths["json"], json.dumps(result, indent=1, default=json_default) + "\n")
+    atomic_write_text(paths["markdown"], to_markdown(result, categories))
     return paths
 
 
-def _json_default(x):
+def json_default(x):
+    """``json.dumps(default=...)`` for numpy scalars / arrays and paths."""
     import numpy as np
     if isinstance(x, np.generic):
         return x.item()

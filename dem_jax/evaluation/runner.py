@@ -21,7 +21,7 @@ import math
 import time
 import zlib
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -86,7 +86,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
              params: Any = None, video_dir: str | Path | None = None, video_episodes: int = 0,
              time_policy: bool = True, cache: EvalCache | None = None,
              log: Callable[[str], None] | None = print, compile_workers: int = 1,
-             one_program: bool = False) -> dict:
+             one_program: bool = False, done: Mapping[str, dict] | None = None,
+             on_task: Callable[[str, dict], None] | None = None) -> dict:
     """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
 
     Args:
@@ -101,9 +102,13 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         once in threads while earlier tasks roll out (each task's program is compiled separately: one
         MJX model per task); the results are the same as with 1.
       one_program: all tasks in one mixed batch and one compiled program (module docstring).
+      done: entries of tasks already evaluated with these settings (``evaluate.py``'s partial results):
+        those tasks are not run again and their entries are used as they are.
+      on_task: called as ``on_task(task, entry)`` once each task's entry is final (to save it).
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
     stderr, mean_length, policy_ms_median/mean, compile_s, wall_s, steps_per_s, per-episode seeds,
-    instructions, success, length), ``categories``, ``average``, ``totals``, ``videos``.
+    instructions, success, length, its videos), ``categories``, ``average``, ``totals`` (``done`` tasks'
+    times included, except in ``elapsed_s``), ``videos``.
     """
     import envs
     if isinstance(policy, str) and policy not in REFERENCE_POLICIES:
@@ -122,14 +127,18 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     needs_images = policy.needs_images if isinstance(policy, PolicyFn) else False
     render = needs_images or k_video > 0
     label = policy.name if isinstance(policy, PolicyFn) else policy
-    per_task, videos, t_all = {}, [], time.perf_counter()
+    per_task, t_all = {}, time.perf_counter()
 
     # the params every compiled program gets: through PolicyFn.prepare once per evaluation
     prepared = policy.program_params(params) if isinstance(policy, PolicyFn) else params
-    todo = names  # tasks evaluated one program each
-    if one_program and len(names) > 1:
-        per_task = _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset,
-                                prepared, video_dir, k_video, time_policy, cache, render, label, log, videos)
+    done = {t: dict(done[t]) for t in names if t in (done or {})}
+    todo = [t for t in names if t not in done]  # tasks evaluated one program each
+    if one_program and len(todo) > 1:
+        per_task = _one_program(policy, todo, episodes, n, resolution, replan, max_steps, seed, seed_offset,
+                                prepared, video_dir, k_video, time_policy, cache, render, label, log)
+        for task in todo:
+            if on_task is not None:
+                on_task(task, per_task[task])
         todo = []
 
     def setup(task):
@@ -163,6 +172,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         for task in todo:
             env, pol, p, ro = setup(task)
             succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
+            task_videos: list[str] = []
             for b in range(batches):
                 state0, instr, lang, k_roll = first.pop(task) if b == 0 and task in first else \
                     batch_inputs(env, pol, task, b)
@@ -178,13 +188,18 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 wall += out["wall_s"]
                 steps += out["world_steps"]
                 if b == 0 and k_video:
-                    _write_videos(videos, video_dir, task, out, range(k_video), instr, env.control_dt)
+                    task_videos = _write_videos(video_dir, task, out, range(k_video), instr, env.control_dt)
             per_task[task] = _task_entry(task, succ, length, seeds, texts, lat, compile_s, wall, steps, n,
                                          batches, ro.replan)
+            per_task[task]["videos"] = task_videos
             _log_entry(log, label, task, per_task[task])
+            if on_task is not None:
+                on_task(task, per_task[task])
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+    per_task = {t: done[t] if t in done else per_task[t] for t in names}
+    videos = [v for e in per_task.values() for v in e.get("videos", [])]
     summary = report.summarize(per_task, envs.CATEGORIES)
     wall = sum(e["wall_s"] for e in per_task.values())
     steps = sum(e["world_steps"] for e in per_task.values())
@@ -210,14 +225,16 @@ def _task_entry(task, succ, length, seeds, texts, lat, compile_s, wall, steps, n
     return entry
 
 
-def _write_videos(videos: list, video_dir, task: str, out: dict, worlds, instr, control_dt: float) -> None:
-    """MP4 of each world in ``worlds`` (its frames up to its episode end) as ``<task>_ep<j>.mp4``."""
+def _write_videos(video_dir, task: str, out: dict, worlds, instr, control_dt: float) -> list[str]:
+    """MP4 of each world in ``worlds`` (its frames up to its episode end) as ``<task>_ep<j>.mp4``; their paths."""
     from dem_jax.evaluation.video import write_episode_video
+    paths = []
     for j, w in enumerate(worlds):
         frames = out["frames"][: int(out["length"][w]) + 1, w]
         path = Path(video_dir) / f"{task}_ep{j:03d}.mp4"
         write_episode_video(path, frames, instr[w], fps=1.0 / control_dt)
-        videos.append(str(path))
+        paths.append(str(path))
+    return paths
 
 
 def _log_entry(log, label: str, task: str, entry: dict) -> None:
@@ -229,7 +246,7 @@ def _log_entry(log, label: str, task: str, entry: dict) -> None:
 
 
 def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset, params,
-                 video_dir, k_video, time_policy, cache, render, label, log, videos) -> dict:
+                 video_dir, k_video, time_policy, cache, render, label, log) -> dict:
     """``evaluate(one_program=True)``: T tasks x n worlds in one mixed env; world w does task w mod T."""
     t_n = len(names)
     env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
@@ -238,7 +255,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video * t_n,
                        time_policy=time_policy)
     p = pol.params if params is None else params
-    res = {t: {"succ": [], "length": [], "seeds": [], "texts": []} for t in names}
+    res = {t: {"succ": [], "length": [], "seeds": [], "texts": [], "videos": []} for t in names}
     lat, wall, steps, compile_s = [], 0.0, 0, 0.0
     for b in range(math.ceil(episodes / n)):
         # World ti + j*T (task ti, its j-th world) gets the layout seed world j of a per-task run gets: the
@@ -264,7 +281,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
             r["seeds"] += out["seed"][idx].tolist()
             r["texts"] += [instr[i] for i in idx]
             if b == 0 and k_video:
-                _write_videos(videos, video_dir, task, out, idx[:k_video], instr, env.control_dt)
+                r["videos"] = _write_videos(video_dir, task, out, idx[:k_video], instr, env.control_dt)
         lat += out["policy_ms"].tolist()
         wall += out["wall_s"]
         steps += out["world_steps"]
@@ -273,5 +290,6 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
         r = res[task]
         per_task[task] = _task_entry(task, r["succ"], r["length"], r["seeds"], r["texts"], lat, compile_s / t_n,
                                      wall / t_n, steps // t_n, n, math.ceil(episodes / n), ro.replan)
+        per_task[task]["videos"] = r["videos"]
         _log_entry(log, label, task, per_task[task])
     return per_task
