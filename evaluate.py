@@ -111,6 +111,9 @@ def main(argv=None) -> int:
         done, skipped = load_done(out, names, settings)
         for task, why in skipped.items():
             print(f"[eval] {task}: not reusing {task_file(out, task)}: {why}")
+        if args.one_program and done and len(done) < len(names):  # one program's results depend on its tasks
+            print(f"[eval] --one-program: {sorted(done)} run again with the other tasks in one program")
+            done = {}
         for task in done:
             print(f"[eval] {task}: kept from {task_file(out, task)} (same policy and settings; --overwrite "
                   "re-runs it)")

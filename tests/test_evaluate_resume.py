@@ -68,6 +68,13 @@ def test_cli_passes_saved_tasks_and_saves_new_ones(tmp_path, monkeypatch, capsys
     assert "OpenDrawer: not reusing" in capsys.readouterr().out
     assert cli.main(_args(tmp_path, "--seed", "3", "--overwrite")) == 0 and calls[-1] == []
     assert cli.main(_args(tmp_path, "--seed", "3")) == 0 and calls[-1] == TASKS
+    # one program evaluates its tasks together: a subset of them saved is run again with the rest
+    assert cli.main(_args(tmp_path, "--one-program")) == 0 and calls[-1] == []
+    assert cli.main(_args(tmp_path, "--one-program")) == 0 and calls[-1] == TASKS
+    task_file(tmp_path, TASKS[0]).unlink()
+    capsys.readouterr()
+    assert cli.main(_args(tmp_path, "--one-program")) == 0 and calls[-1] == []
+    assert "--one-program: ['TurnOnSinkFaucet'] run again with the other tasks" in capsys.readouterr().out
 
 
 @pytest.mark.slow
