@@ -2,6 +2,8 @@
 
 Bare config names resolve in ``configs/`` (and ``configs/ablations/``); ``--workdir`` defaults to
 ``runs/<config>[_<variant>]``. A run resumes automatically from the latest checkpoint in its workdir.
+Ctrl-C (SIGINT) or SIGTERM saves a checkpoint after the step in flight and exits with 130 / 143; press it
+twice to stop at once.
 """
 import sys
 
@@ -44,6 +46,11 @@ def main(argv):
     stats = getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}
     if "peak_bytes_in_use" in stats:
         print(f"[train] peak device memory {stats['peak_bytes_in_use'] / 2**30:.2f} GiB on {jax.devices()[0].device_kind}")
+    if summary.get("stopped_by"):  # Ctrl-C / SIGTERM: checkpoint saved; exit as the signal would (130 / 143)
+        import signal
+        print(f"train.py: stopped by {summary['stopped_by']} at step {summary['end_step']}; checkpoint saved, "
+              f"`python train.py` with the same arguments resumes", file=sys.stderr)
+        sys.exit(128 + signal.Signals[summary["stopped_by"]].value)
 
 
 if __name__ == "__main__":

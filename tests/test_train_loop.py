@@ -1,5 +1,8 @@
-"""Trainer: optimizer groups, a short run, in-process exact resume, non-finite stop, params-only restore."""
+"""Trainer: optimizer groups, a short run, in-process exact resume, non-finite stop, stop on SIGINT / SIGTERM,
+params-only restore."""
 import json
+import os
+import signal
 
 import jax
 import numpy as np
@@ -88,3 +91,25 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypa
 def test_non_finite_message_without_a_checkpoint():
     assert str(NonFiniteError(4, "loss", float("nan"), None)).endswith("training stopped, no checkpoint was saved yet")
     assert str(NonFiniteError(5, "loss", float("nan"), 3)).endswith("the last good checkpoint is step 3")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_saves_a_checkpoint_then_stops_and_resumes_exactly(tmp_path, monkeypatch, sig):
+    straight = train(_cfg("total_steps=8", "checkpoint.every=100"), tmp_path / "a")
+    orig = synthetic_data.SyntheticSource.__next__
+
+    def nxt(self):
+        if self.position == 4:  # while fetching step 5's batch (before any periodic checkpoint)
+            os.kill(os.getpid(), sig)
+        return orig(self)
+    monkeypatch.setattr(synthetic_data.SyntheticSource, "__next__", nxt)
+    before = signal.getsignal(sig)
+    out = train(_cfg("total_steps=8", "checkpoint.every=100"), tmp_path / "b")
+    assert out["stopped_by"] == sig.name and out["end_step"] == 5  # the step in flight is finished, then saved
+    assert signal.getsignal(sig) is before
+    from dem_jax.training.checkpointing import Checkpointer
+    assert Checkpointer(tmp_path / "b" / "checkpoints", every=100).latest_step() == 5
+    monkeypatch.setattr(synthetic_data.SyntheticSource, "__next__", orig)
+    resumed = train(_cfg("total_steps=8", "checkpoint.every=100"), tmp_path / "b")
+    assert resumed["start_step"] == 5 and resumed["end_step"] == 8 and resumed["stopped_by"] is None
+    assert max(abs(resumed["losses"][s] - straight["losses"][s]) for s in (6, 7, 8)) <= 1e-6

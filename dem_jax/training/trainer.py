@@ -7,6 +7,8 @@ step ``n``'s dropout-free randomness is ``fold_in(rng, n)``, so resuming reprodu
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -102,7 +104,10 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
     ``stop_after``: stop (after saving) once this many total steps are done, without changing the schedule
     (used to test interruption). ``config.max_minutes`` > 0 stops the same way (checkpoint, then return)
     at the first step that ends that many minutes after the loop started (compile included).
-    Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts"}``.
+    SIGINT (Ctrl-C) or SIGTERM (a scheduler's preemption) stops the same way after the step in flight; a
+    second one stops at once (from the main thread only; the handlers are restored on return).
+    Returns ``{"start_step", "end_step", "losses": {step: loss}, "counts", "stopped_by"}`` (``stopped_by``:
+    the signal's name, else None).
     Raises :class:`NonFiniteError` on a non-finite metric (pending saves are finished first) and
     :class:`ConfigError` for a bad config (before the workdir is touched when the range checks catch it).
     Logged metrics also carry ``data_wait_ms``: the mean host time per step spent waiting for the data
@@ -164,6 +169,16 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
     step = start
     max_s = 60.0 * float(config.get("max_minutes", 0) or 0)
     t_loop = time.perf_counter()
+    stopped_by: list[str] = []  # the signal asking to stop at the next step boundary
+
+    def on_signal(signum, frame):
+        if stopped_by:  # asked twice: stop now (the last saved checkpoint stays)
+            raise KeyboardInterrupt
+        stopped_by.append(signal.Signals(signum).name)
+        log.write(f"[train] {stopped_by[0]}: saving a checkpoint after the step in flight, then stopping "
+                  "(send it again to stop at once)")
+    handlers = ({s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+                if threading.current_thread() is threading.main_thread() else {})
     try:
         while step < total:
             t_wait = time.perf_counter()
@@ -173,7 +188,7 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
             step += 1
             pending.append((step, metrics))
             out_of_time = max_s > 0 and time.perf_counter() - t_loop >= max_s
-            final = step == total or out_of_time
+            final = step == total or out_of_time or bool(stopped_by)
             save = ckpt.should_save(step, final=final)
             if save or final or (config.log.every and step % config.log.every == 0):
                 drain(step)
@@ -188,9 +203,15 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
                 log.write(f"[train] max_minutes={config.max_minutes} reached at step {step}: checkpoint saved, "
                           "stopping (a re-run resumes)")
                 break
+            if stopped_by and step < total:
+                log.write(f"[train] {stopped_by[0]} at step {step}: checkpoint saved, stopping (a re-run resumes)")
+                break
     finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
         ckpt.close()
         if hasattr(source, "close"):
             source.close()
     log.close()
-    return {"start_step": start, "end_step": step, "losses": losses, "counts": counts}
+    return {"start_step": start, "end_step": step, "losses": losses, "counts": counts,
+            "stopped_by": stopped_by[0] if stopped_by else None}
