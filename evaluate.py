@@ -52,11 +52,13 @@ def parse_args(argv=None):
     p.add_argument("--replan", type=int_at_least(1), default=None,
                    help="actions executed per policy call (default: the checkpoint's model.replan_every, "
                         "8 for chunk 16; always 1 for single-action policies)")
-    p.add_argument("--max-steps", type=int_at_least(1), default=None, help="cap on control steps (default: task horizon)")
+    p.add_argument("--max-steps", type=int_at_least(1), default=None,
+                   help="cap on control steps (default: task horizon)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (resets, instructions, policy noise)")
     p.add_argument("--seed-offset", type=int, default=None,
                    help="layout seed offset (default: the evaluation range, dem_jax.evaluation.seeds)")
-    p.add_argument("--videos", type=int_at_least(0), default=2, help="MP4s of the first k episodes per task (0: none)")
+    p.add_argument("--videos", type=int_at_least(0), default=2,
+                   help="MP4s of the first k episodes per task (0: none)")
     p.add_argument("--no-time-policy", action="store_true", help="skip in-loop policy latency callbacks")
     p.add_argument("--out", default=None, help="output dir (default: <checkpoint>/eval or runs/eval_<policy>)")
     p.add_argument("--overwrite", action="store_true",

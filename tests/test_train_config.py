@@ -106,7 +106,7 @@ def test_range_checks_name_every_bad_field():
         assert part in msg, msg
     import ml_collections
     check_config(ml_collections.ConfigDict({"model": {"vision_out_stage": "final"}}))  # a word it also takes
-    with pytest.raises(ConfigError, match=r"config.model.vision_out_stage='last' must be a finite number or one of \['final'\]"):
+    with pytest.raises(ConfigError, match=r"vision_out_stage='last' must be a finite number or one of \['final'\]"):
         check_config(ml_collections.ConfigDict({"model": {"vision_out_stage": "last"}}))
 
 
