@@ -3,8 +3,10 @@
 Bare config names resolve in ``configs/`` (and ``configs/ablations/``); ``--workdir`` defaults to
 ``runs/<config>[_<variant>]``. A run resumes automatically from the latest checkpoint in its workdir.
 Ctrl-C (SIGINT) or SIGTERM saves a checkpoint after the step in flight and exits with 130 / 143; press it
-twice to stop at once.
+twice to stop at once. A bad config, dataset or a non-finite loss is one line (``DEM_JAX_TRACEBACK=1``: the
+traceback).
 """
+import os
 import sys
 
 import dem_jax  # noqa: F401  (XLA flags before jax starts)
@@ -36,6 +38,8 @@ def main(argv):
     try:
         summary = trainer.train(_CONFIG.value, workdir, overwrite=_OVERWRITE.value, stop_after=_STOP_AFTER.value)
     except (trainer.NonFiniteError, trainer.ConfigError, DatasetError) as e:
+        if os.environ.get("DEM_JAX_TRACEBACK"):  # the full traceback, e.g. of a builder's ValueError
+            raise
         sys.exit(f"train.py: {e}")
     losses = summary["losses"]
     if losses:

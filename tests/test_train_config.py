@@ -1,4 +1,5 @@
 """Config resolution, variants, overrides, unknown-key and out-of-range errors and the ablation configs."""
+import os
 import re
 import subprocess
 import sys
@@ -133,3 +134,10 @@ def test_cli_bad_value_is_one_line(args, message, tmp_path):
     assert r.returncode == 1, r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith(message), r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_cli_traceback_on_request(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO_ROOT / "train.py"), "--config", "dem.py:test", "--workdir",
+                        str(tmp_path / "w"), "--config.model.head=foo"], capture_output=True, text=True,
+                       cwd=REPO_ROOT, timeout=300, env={**os.environ, "DEM_JAX_TRACEBACK": "1"})
+    assert r.returncode == 1 and "Traceback" in r.stderr and "ValueError: unknown model.head" in r.stderr
