@@ -125,7 +125,7 @@ def main(argv=None) -> int:
                           seed=args.seed, seed_offset=seed_offset, video_dir=out / "videos" if args.videos else None,
                           video_episodes=args.videos, time_policy=not args.no_time_policy,
                           compile_workers=args.compile_workers, one_program=args.one_program, done=done,
-                          on_task=lambda task, entry: save_task(out, task, entry, settings))
+                          on_task=lambda task, entry: save_task(out, task, entry, settings), progress=True)
     except ValueError as e:
         sys.exit(f"evaluate.py: {e}")
     paths = write_reports(result, out, envs.CATEGORIES)

@@ -38,11 +38,12 @@ def test_load_done_matches_settings_exactly(tmp_path):
     assert skipped["OpenCabinet"] == "its videos are missing" and "TurnOffStove" not in skipped
 
 
-def test_evaluate_uses_done_entries_and_runs_nothing_for_them():
+def test_evaluate_uses_done_entries_and_runs_nothing_for_them(capsys):
     done = {t: _entry(t, 100.0 + i) for i, t in enumerate(TASKS)}
     seen = []
     res = runner.evaluate("zero", tasks=TASKS[::-1], episodes=2, num_envs=2, resolution=16, done=done,
-                          on_task=lambda t, e: seen.append(t), log=None)
+                          on_task=lambda t, e: seen.append(t), log=None, progress=True)
+    assert "4/4" in capsys.readouterr().err  # the bar starts at the kept tasks' episodes
     assert list(res["tasks"]) == TASKS[::-1] and seen == []  # nothing was run, so nothing new to save
     assert res["tasks"]["OpenDrawer"]["mean_length"] == 100.0 and res["totals"]["world_steps"] == 16
 

@@ -87,7 +87,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
              time_policy: bool = True, cache: EvalCache | None = None,
              log: Callable[[str], None] | None = print, compile_workers: int = 1,
              one_program: bool = False, done: Mapping[str, dict] | None = None,
-             on_task: Callable[[str, dict], None] | None = None) -> dict:
+             on_task: Callable[[str, dict], None] | None = None, progress: bool = False) -> dict:
     """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
 
     Args:
@@ -105,6 +105,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       done: entries of tasks already evaluated with these settings (``evaluate.py``'s partial results):
         those tasks are not run again and their entries are used as they are.
       on_task: called as ``on_task(task, entry)`` once each task's entry is final (to save it).
+      progress: a tqdm bar (stderr) over all episodes, updated per batch, naming the task and whether it is
+        compiling or rolling out; ``log`` lines are then written above it.
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
     stderr, mean_length, policy_ms_median/mean, compile_s, wall_s, steps_per_s, per-episode seeds,
     instructions, success, length, its videos), ``categories``, ``average``, ``totals`` (``done`` tasks'
@@ -133,9 +135,11 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     prepared = policy.program_params(params) if isinstance(policy, PolicyFn) else params
     done = {t: dict(done[t]) for t in names if t in (done or {})}
     todo = [t for t in names if t not in done]  # tasks evaluated one program each
+    bar = _Progress(len(names) * episodes, len(done) * episodes, log, enabled=progress)
+    log = bar.write
     if one_program and len(todo) > 1:
         per_task = _one_program(policy, todo, episodes, n, resolution, replan, max_steps, seed, seed_offset,
-                                prepared, video_dir, k_video, time_policy, cache, render, label, log)
+                                prepared, video_dir, k_video, time_policy, cache, render, label, log, bar)
         for task in todo:
             if on_task is not None:
                 on_task(task, per_task[task])
@@ -170,6 +174,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 ro.lower(p, state0, lang, k_roll)
                 pending[task] = pool.submit(ro.compile, p, state0, lang, k_roll)
         for task in todo:
+            bar.phase(task, "building the env")
             env, pol, p, ro = setup(task)
             succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
             task_videos: list[str] = []
@@ -177,9 +182,12 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 state0, instr, lang, k_roll = first.pop(task) if b == 0 and task in first else \
                     batch_inputs(env, pol, task, b)
                 if b == 0:
+                    bar.phase(task, "compiling")
                     compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
+                bar.phase(task, f"batch {b + 1}/{batches}")
                 out = ro(p, state0, lang, k_roll)
                 keep = min(n, episodes - b * n)
+                bar.update(keep)
                 succ += out["success"][:keep].tolist()
                 length += out["length"][:keep].tolist()
                 seeds += out["seed"][:keep].tolist()
@@ -198,6 +206,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+        bar.close()
     per_task = {t: done[t] if t in done else per_task[t] for t in names}
     videos = [v for e in per_task.values() for v in e.get("videos", [])]
     summary = report.summarize(per_task, envs.CATEGORIES)
@@ -237,6 +246,31 @@ def _write_videos(video_dir, task: str, out: dict, worlds, instr, control_dt: fl
     return paths
 
 
+class _Progress:
+    """tqdm bar over episodes (stderr; a no-op unless ``enabled``) whose ``write`` puts ``log`` lines above it."""
+
+    def __init__(self, total: int, initial: int, log, enabled: bool):
+        from tqdm.auto import tqdm
+        self._bar = tqdm(total=total, initial=initial, unit="ep", desc="eval", dynamic_ncols=True,
+                         disable=not enabled)
+        self._log, self._enabled = log, enabled
+
+    def phase(self, task: str, what: str) -> None:
+        self._bar.set_description_str(f"{task}: {what}")
+
+    def update(self, n: int) -> None:
+        self._bar.update(n)
+
+    def write(self, msg: str) -> None:
+        if self._enabled and self._log is print:
+            self._bar.write(msg)
+        elif self._log is not None:
+            self._log(msg)
+
+    def close(self) -> None:
+        self._bar.close()
+
+
 def _log_entry(log, label: str, task: str, entry: dict) -> None:
     if log:
         log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
@@ -246,7 +280,7 @@ def _log_entry(log, label: str, task: str, entry: dict) -> None:
 
 
 def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset, params,
-                 video_dir, k_video, time_policy, cache, render, label, log) -> dict:
+                 video_dir, k_video, time_policy, cache, render, label, log, bar) -> dict:
     """``evaluate(one_program=True)``: T tasks x n worlds in one mixed env; world w does task w mod T."""
     t_n = len(names)
     env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
@@ -270,9 +304,12 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
         lang = pol.encode(instr) if pol.encode is not None else {}
         k_roll = jax.random.PRNGKey(seed + 2 * b + 1)
         if b == 0:
+            bar.phase(f"{t_n} tasks", "compiling")
             compile_s = ro.compile(p, state0, lang, k_roll)
+        bar.phase(f"{t_n} tasks", f"batch {b + 1}/{math.ceil(episodes / n)}")
         out = ro(p, state0, lang, k_roll)
         keep = min(n, episodes - b * n)
+        bar.update(keep * t_n)
         for ti, task in enumerate(names):
             idx = np.arange(ti, t_n * n, t_n)[:keep]
             r = res[task]
