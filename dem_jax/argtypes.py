@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Callable, Sequence
 
 
@@ -32,7 +33,7 @@ def float_at_least(lo: float, strict: bool = False) -> Callable[[str], float]:
     """Parser of one finite float ``>= lo`` (``> lo`` if ``strict``)."""
     def parse(text: str) -> float:
         v = _number(text, float)
-        if not (v > lo if strict else v >= lo) or v != v or v == float("inf"):
+        if not math.isfinite(v) or not (v > lo if strict else v >= lo):
             raise argparse.ArgumentTypeError(f"must be a finite number {'>' if strict else '>='} {lo}, got {text}")
         return v
     parse.__name__ = f"float >= {lo}"
@@ -68,3 +69,11 @@ def task_names(spec: str | Sequence[str], known: Sequence[str]) -> list[str]:
     if unknown:
         raise ValueError(f"unknown or unimplemented tasks {unknown}; implemented: {sorted(known)}")
     return names
+
+
+def parsed_tasks(parser: argparse.ArgumentParser, spec: str | Sequence[str], known: Sequence[str]) -> list[str]:
+    """:func:`task_names`, an unknown task being ``parser``'s usage error (exit 2)."""
+    try:
+        return task_names(spec, known)
+    except ValueError as e:
+        parser.error(str(e))

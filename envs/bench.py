@@ -15,7 +15,7 @@ import envs  # noqa: F401  (configures XLA before jax)
 import jax
 import jax.numpy as jnp
 
-from dem_jax.argtypes import int_at_least, task_names
+from dem_jax.argtypes import int_at_least, parsed_tasks
 
 
 def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int = 8, impl: str | None = None,
@@ -59,10 +59,7 @@ def main(argv=None):
                    help="MJX physics implementation (default: envs.registry.default_impl(): $DEM_JAX_MJX_IMPL or jax)")
     p.add_argument("--physics-only", action="store_true", help="no cameras (skips the rendering row)")
     a = p.parse_args(argv)
-    try:
-        (a.task,) = task_names([a.task], envs.TASKS)
-    except ValueError as e:
-        p.error(str(e))
+    parsed_tasks(p, [a.task], envs.TASKS)
     r = bench(a.task, a.worlds, a.resolution, a.steps, impl=a.impl, physics_only=a.physics_only)
     w = r["worlds"]
     dev = jax.devices()[0]

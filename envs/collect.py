@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dem_jax.argtypes import float_at_least, int_at_least, task_names
+from dem_jax.argtypes import float_at_least, int_at_least, parsed_tasks
 from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
 from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
 from dem_jax.data.writer import DatasetWriter, kitchen_features
@@ -205,10 +205,7 @@ def main(argv=None) -> int:
 
     import envs
 
-    try:
-        names = task_names(args.tasks, envs.TASKS)
-    except ValueError as e:
-        p.error(str(e))
+    names = parsed_tasks(p, args.tasks, envs.TASKS)
     t0 = time.time()
     stop = threading.Event()
 

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
-from dem_jax.argtypes import int_at_least, task_names
+from dem_jax.argtypes import int_at_least, parsed_tasks
 
 
 def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | None = None) -> dict:
@@ -60,10 +60,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int_at_least(1), default=16, help="worlds per batch (seeds must be a multiple)")
     a = p.parse_args(argv)
-    try:
-        tasks = task_names(a.tasks, envs.TASKS)
-    except ValueError as e:
-        p.error(str(e))
+    tasks = parsed_tasks(p, a.tasks, envs.TASKS)
     if a.seeds % min(a.batch, a.seeds):
         p.error(f"--seeds {a.seeds} must be a multiple of --batch {a.batch}")
     print("| task | category | worlds | expert success | success at reset | NaN | steps | s |")

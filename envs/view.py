@@ -13,7 +13,7 @@ import imageio.v3 as iio
 import jax
 import numpy as np
 
-from dem_jax.argtypes import int_at_least, task_names
+from dem_jax.argtypes import int_at_least, parsed_tasks
 
 
 def rollout_video(task: str, seed: int, out: str, resolution: int = 128, max_steps: int = 300,
@@ -58,10 +58,7 @@ def main(argv=None):
     if not (a.task and a.out) and not a.grid:
         p.error("give --task and --out, and/or --grid")
     if a.task:
-        try:
-            (a.task,) = task_names([a.task], envs.TASKS)
-        except ValueError as e:
-            p.error(str(e))
+        parsed_tasks(p, [a.task], envs.TASKS)
     if a.task and a.out:
         print(rollout_video(a.task, a.seed, a.out, a.resolution))
     if a.grid:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from typing import Callable
 
+from dem_jax.training.config_loader import get_dotted
+
 
 class ConfigError(ValueError):
     """A config field is out of range or names something unknown (the message names the field)."""
@@ -75,20 +77,11 @@ RULES: dict[str, tuple[Callable, str]] = {
 WORDS = {"model.vision_out_stage": ("final",)}  # non-numeric values a field also takes
 
 
-def _get(config, dotted: str):
-    node = config
-    for part in dotted.split("."):
-        if part not in node:
-            return None
-        node = node[part]
-    return node
-
-
 def check_config(config) -> None:
     """Raise :class:`ConfigError` listing every field of ``RULES`` (and cross-field rule) the config breaks."""
     problems = []
     for key, (ok, what) in RULES.items():
-        v = _get(config, key)
+        v = get_dotted(config, key, None)
         if v is None or v in WORDS.get(key, ()):
             continue
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -96,10 +89,10 @@ def check_config(config) -> None:
             problems.append(f"config.{key}={v!r} must be a finite number{words}")
         elif not ok(v):
             problems.append(f"config.{key}={v!r} {what}")
-    chunk, replan = _get(config, "data.chunk"), _get(config, "model.replan_every")
+    chunk, replan = get_dotted(config, "data.chunk", None), get_dotted(config, "model.replan_every", None)
     if isinstance(chunk, int) and isinstance(replan, int) and replan > chunk >= 1:
         problems.append(f"config.model.replan_every={replan} must be <= config.data.chunk={chunk}")
-    total, warmup = _get(config, "total_steps"), _get(config, "optim.warmup_steps")
+    total, warmup = get_dotted(config, "total_steps", None), get_dotted(config, "optim.warmup_steps", None)
     if isinstance(total, int) and isinstance(warmup, int) and warmup > total >= 1:
         problems.append(f"config.optim.warmup_steps={warmup} must be <= config.total_steps={total}")
     if problems:

@@ -67,7 +67,7 @@ def load_config(spec: str, overrides: Iterable[str] = ()) -> ml_collections.Conf
         if not sep:
             raise ValueError(f"override {item!r} must be key=value")
         check_key(config, key)
-        _set_dotted(config, key, _parse_value(raw, _get_dotted(config, key)))
+        _set_dotted(config, key, _parse_value(raw, get_dotted(config, key)))
     config.lock()
     return config
 
@@ -108,9 +108,15 @@ def check_key(config: ml_collections.ConfigDict, dotted: str) -> None:
         raise ConfigKeyError(f"unknown config key {dotted!r}; nearest valid keys: {near or 'none'}")
 
 
-def _get_dotted(config, dotted):
+_RAISE = object()
+
+
+def get_dotted(config, dotted: str, default=_RAISE):
+    """``config["a"]["b"]`` for ``"a.b"``; ``default`` if a part is missing (KeyError if none is given)."""
     node = config
     for part in dotted.split("."):
+        if default is not _RAISE and part not in node:
+            return default
         node = node[part]
     return node
 
