@@ -23,7 +23,10 @@ import dem_jax  # noqa: F401  (XLA flags before jax starts)
 from dem_jax.argtypes import int_at_least
 
 
-def parse_args(argv=None):
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked before anything is built: a bad value is a usage error (exit 2); a bad
+    combination, task name or ``--random-init`` config (with its ``--set`` overrides) is one line (exit 1).
+    ``tasks``: the task names, a list."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     src = p.add_mutually_exclusive_group(required=True)
@@ -64,20 +67,34 @@ def parse_args(argv=None):
     p.add_argument("--overwrite", action="store_true",
                    help="re-run every task, also those whose results <out>/tasks/<Task>.json has from a run with "
                         "the same policy and settings (default: keep them)")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.set and not a.random_init:
+        sys.exit("evaluate.py: --set applies to --random-init only")
+    if a.compute_dtype and a.policy:
+        sys.exit("evaluate.py: --compute-dtype applies to --checkpoint / --random-init only")
+    if a.random_init:
+        from dem_jax.training.config_check import check_config
+        from dem_jax.training.config_loader import load_config
+        try:
+            check_config(load_config(a.random_init, a.set))
+        except (ValueError, KeyError, FileNotFoundError) as e:  # ConfigError, ConfigKeyError among them
+            sys.exit(f"evaluate.py: --random-init {a.random_init}: {e}")
+    import envs
+    from dem_jax.argtypes import task_names
+    try:
+        a.tasks = task_names(a.tasks, envs.TASKS)
+    except ValueError as e:
+        sys.exit(f"evaluate.py: --tasks {a.tasks}: {e}")
+    return a
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     import envs
-    from dem_jax.argtypes import task_names
     from dem_jax.evaluation import EVAL_SEED_OFFSET, PolicyFn, evaluate, load_policy, to_markdown, write_reports
     from dem_jax.evaluation.resume import load_done, params_fingerprint, save_task, task_file
 
-    if args.set and not args.random_init:
-        sys.exit("evaluate.py: --set applies to --random-init only")
-    if args.compute_dtype and args.policy:
-        sys.exit("evaluate.py: --compute-dtype applies to --checkpoint / --random-init only")
+    names = args.tasks
     if args.checkpoint:
         from dem_jax.training.checkpointing import CheckpointError
         try:
@@ -96,10 +113,6 @@ def main(argv=None) -> int:
     else:
         policy = args.policy
         out = Path(args.out or f"runs/eval_{args.policy}")
-    try:
-        names = task_names(args.tasks, envs.TASKS)
-    except ValueError as e:
-        sys.exit(f"evaluate.py: --tasks {args.tasks}: {e}")
     seed_offset = EVAL_SEED_OFFSET if args.seed_offset is None else args.seed_offset
     fn = policy if isinstance(policy, PolicyFn) else None
     settings = {"policy": fn.name if fn else policy, "params": params_fingerprint(fn.params if fn else None),

@@ -29,12 +29,17 @@ def host_ms(fn, calls: int) -> float:
     return 1e3 * statistics.median(ts)
 
 
-def main() -> None:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value is a usage error, exit 2)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", choices=("full", "small"), default="full", help="config of the cached row")
     ap.add_argument("--calls", type=int_at_least(1), default=20, help="calls per median")
     ap.add_argument("--repeats", type=int_at_least(1), default=3, help="medians per row")
-    args = ap.parse_args()
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     print(f"device {jax.devices()[0]}")
     for per_step, name in ((False, args.config), (True, "small")):
         pol = bench_policy(name, per_step=per_step, packed=True)

@@ -77,11 +77,16 @@ def build_tree(src: str) -> dict[str, tuple[bytes, int]]:
     return tree
 
 
-def main() -> None:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line (``--src``, ``--limit``)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--src", default=".whl", help="folder holding g1, g2, ... (device-wheels.sh output)")
     ap.add_argument("--limit", type=int, default=60_000_000, help="bytes per group (one device call)")
-    args = ap.parse_args()
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     tree = build_tree(args.src)
     raw = sum(len(d) for d, _ in tree.values())
     buf = io.BytesIO()

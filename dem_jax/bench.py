@@ -1,6 +1,6 @@
 """Policy-call latency benchmark (the paper's Table II protocol).
 
-    python -m dem_jax.bench latency [--config small|full] [--batch 1 | --batch 8,32,128] [--json PATH]
+    python -m dem_jax.bench latency [--config small|full] [--batch 1|8,32,128] [--json PATH]
 
 Protocol: batch 1, bf16 compute, 100 warm-up calls, then the median over >= 300 calls of
 ``Policy.act`` each synced with ``block_until_ready``; calls/s = 1000 / median ms; mean GPU power
@@ -207,7 +207,9 @@ def markdown(rows: list[dict], device: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value or variant is a usage error, exit 2). ``variant_list``:
+    ``[(label, parse_variant kwargs)]``, one entry labelled "" when ``--variants`` is not given."""
     ap = argparse.ArgumentParser(prog="python -m dem_jax.bench", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     lat = sub.add_parser("latency", help="Table II protocol: batch-1 policy-call latency")
@@ -232,20 +234,24 @@ def main(argv=None) -> int:
     lat.add_argument("--rows", choices=("both", "cached", "per-step"), default="both", help="which rows to time")
     lat.add_argument("--json", default="latency.json", help="output JSON path")
     args = ap.parse_args(argv)
-    batches = args.batch
+    if args.variants:
+        try:
+            args.variant_list = [(v, parse_variant(v)) for v in args.variants.split(",") if v]
+        except ValueError as e:
+            ap.error(str(e))
+    else:
+        args.variant_list = [("", dict(depthwise=args.depthwise, downsample=args.downsample,
+                                       packed=not args.no_packed, fast_head=not args.no_fast_head))]
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    batches, variants = args.batch, args.variant_list
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     config = args.config if args.config != "auto" else ("small" if dev.platform == "cpu" else "full")
     modes = {"both": (False, True), "cached": (False,), "per-step": (True,)}[args.rows]
-
-    if args.variants:
-        try:
-            variants = [(v, parse_variant(v)) for v in args.variants.split(",") if v]
-        except ValueError as e:
-            ap.error(str(e))
-    else:
-        variants = [("", dict(depthwise=args.depthwise, downsample=args.downsample, packed=not args.no_packed,
-                              fast_head=not args.no_fast_head))]
     done: list[dict] = []
     current: list[dict] = []  # rows of the variant being timed (kept if it fails later)
 

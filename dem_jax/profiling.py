@@ -176,7 +176,9 @@ def table(s: dict, top: int = 25) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value or variant is a usage error, exit 2); ``variant_kw``: the
+    parsed ``--variant``."""
     ap = argparse.ArgumentParser(prog="python -m dem_jax.profiling", description=__doc__.split("\n")[0])
     ap.add_argument("--config", choices=("auto", "small", "full"), default="auto")
     ap.add_argument("--batch", type=int_at_least(1), default=1)
@@ -192,9 +194,15 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from dem_jax.bench import parse_variant
     try:
-        v = parse_variant(a.variant)
+        a.variant_kw = parse_variant(a.variant)
     except ValueError as e:
         ap.error(str(e))
+    return a
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    v = a.variant_kw
     config = a.config if a.config != "auto" else ("small" if jax.devices()[0].platform == "cpu" else "full")
     s = profile(config, a.batch, a.per_step, a.calls, a.out, a.dtype, v["depthwise"], a.warmup, a.depth,
                 v["fast_head"], v["packed"], v["downsample"], v["fold"])

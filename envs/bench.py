@@ -49,7 +49,8 @@ def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int
                 repeat_max_abs_dqpos=dq)
 
 
-def main(argv=None):
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value or task name is a usage error, exit 2); nothing is built."""
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task", default="OpenDrawer")
     p.add_argument("--worlds", type=int_at_least(1), default=16)
@@ -60,6 +61,11 @@ def main(argv=None):
     p.add_argument("--physics-only", action="store_true", help="no cameras (skips the rendering row)")
     a = p.parse_args(argv)
     parsed_tasks(p, [a.task], envs.TASKS)
+    return a
+
+
+def main(argv=None):
+    a = parse_args(argv)
     r = bench(a.task, a.worlds, a.resolution, a.steps, impl=a.impl, physics_only=a.physics_only)
     w = r["worlds"]
     dev = jax.devices()[0]

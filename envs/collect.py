@@ -179,7 +179,8 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
             "seconds": round(seconds, 2), "episodes_per_min": round(60.0 * new / max(seconds, 1e-9), 2)}
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value or task name is a usage error, exit 2); ``tasks``: a list."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
@@ -200,12 +201,18 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int_at_least(1), default=1,
                    help="tasks collected at once in threads (their compiles overlap; same episodes)")
     args = p.parse_args(argv)
+    import envs
+    args.tasks = parsed_tasks(p, args.tasks, envs.TASKS)
+    return args
 
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     import jax
 
     import envs
 
-    names = parsed_tasks(p, args.tasks, envs.TASKS)
+    names = args.tasks
     t0 = time.time()
     stop = threading.Event()
 

@@ -1,4 +1,4 @@
-"""Scripted-expert success table: `python -m envs.expert_eval --tasks OpenDrawer,... --seeds 200`.
+"""Scripted-expert success table: `python -m envs.expert_eval --tasks OpenDrawer,TurnOnSinkFaucet --seeds 208`.
 
 Per task: N randomised kitchens (batches of `--batch` worlds), success false at reset, expert rollout until every
 world has succeeded or `--max-steps` / the task horizon; prints success rate, NaN check, steps.
@@ -51,7 +51,8 @@ def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | 
                 nan=nan, steps=used, seconds=time.time() - t0)
 
 
-def main(argv=None):
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value or task name is a usage error, exit 2); ``tasks``: a list."""
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--tasks", default=",".join(sorted(envs.TASKS)),
                    help="comma-separated task names (default: every implemented task) or 'all'")
@@ -60,12 +61,17 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int_at_least(1), default=16, help="worlds per batch (seeds must be a multiple)")
     a = p.parse_args(argv)
-    tasks = parsed_tasks(p, a.tasks, envs.TASKS)
+    a.tasks = parsed_tasks(p, a.tasks, envs.TASKS)
     if a.seeds % min(a.batch, a.seeds):
         p.error(f"--seeds {a.seeds} must be a multiple of --batch {a.batch}")
+    return a
+
+
+def main(argv=None):
+    a = parse_args(argv)
     print("| task | category | worlds | expert success | success at reset | NaN | steps | s |")
     print("|---|---|---|---|---|---|---|---|")
-    for t in tasks:
+    for t in a.tasks:
         r = evaluate(t, a.seeds, a.max_steps, a.seed, a.batch)
         print(f"| {t} | {envs.TASKS[t].category} | {r['n']} | {r['success']:.3f} | "
               f"{r['success_at_reset']:.3f} | {r['nan']} | {r['steps']} | {r['seconds']:.0f} |",

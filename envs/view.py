@@ -47,7 +47,8 @@ def kitchen_grid(out: str, seed: int, resolution: int = 128, n: int = 8) -> None
     imageio.imwrite(out, np.concatenate(rows, axis=0))
 
 
-def main(argv=None):
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value or task name is a usage error, exit 2); nothing is built."""
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task")
     p.add_argument("--seed", type=int, default=0)
@@ -59,6 +60,11 @@ def main(argv=None):
         p.error("give --task and --out, and/or --grid")
     if a.task:
         parsed_tasks(p, [a.task], envs.TASKS)
+    return a
+
+
+def main(argv=None):
+    a = parse_args(argv)
     if a.task and a.out:
         print(rollout_video(a.task, a.seed, a.out, a.resolution))
     if a.grid:

@@ -35,7 +35,8 @@ def bench(root: Path, size: int, workers: int, batch: int, horizon: int, epochs:
             "batches": n, "seconds": round(dt, 3), "samples_per_s": round(n * batch / dt, 1)}
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value is a usage error, exit 2)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int_at_least(8), default=64, help="stored frame size (px)")
     p.add_argument("--image-size", type=int_at_least(8), default=None, help="loader output size (default: --size)")
@@ -49,7 +50,11 @@ def main(argv=None) -> None:
     p.add_argument("--shard-episodes", type=int_at_least(1), default=None, help="default: sized by cache_gb")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
                    help="auto: what envs.collect writes (yuv444p below 128 px, else yuv420p)")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         pix_fmt = args.pix_fmt if args.pix_fmt != "auto" else ("yuv444p" if args.size < 128

@@ -1,7 +1,7 @@
 """Evaluation throughput and memory over repeated evaluations (prints numbers; asserts nothing).
 
     python -m dem_jax.evaluation.bench --tasks OpenDrawer,NavigateKitchen --episodes 16 --resolution 64 \
-        --repeats 5 [--checkpoint runs/tiny | --policy expert]
+        --repeats 5 [--policy expert]     # or --checkpoint runs/tiny
 
 Without ``--checkpoint`` / ``--policy`` the policy is the ``dem.py:tiny`` architecture (test ConvNeXt,
 MiniLM tokens, 128-d head, chunk 16) with random weights: the speed of the trained tiny policy. One
@@ -18,7 +18,7 @@ import sys
 import time
 
 import dem_jax  # noqa: F401  (XLA flags first)
-from dem_jax.argtypes import int_at_least, task_names
+from dem_jax.argtypes import int_at_least, parsed_tasks
 
 
 def _host_mb() -> tuple[float, float]:
@@ -42,7 +42,8 @@ def tiny_policy(image_size: int, seed: int = 0):
     return random_init_policy("dem.py:tiny", [f"data.image_size={image_size}"], seed, name="tiny (random)")
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked (a bad value or task name is a usage error, exit 2); ``tasks``: a list."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", default="OpenDrawer,NavigateKitchen")
     p.add_argument("--episodes", type=int_at_least(1), default=16)
@@ -56,21 +57,25 @@ def main(argv=None) -> int:
     src.add_argument("--checkpoint", default=None)
     src.add_argument("--policy", choices=("expert", "random", "zero"), default=None)
     args = p.parse_args(argv)
+    import envs
+    args.tasks = parsed_tasks(p, args.tasks, envs.TASKS)
+    return args
 
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     import jax
 
-    import envs
     from dem_jax.evaluation import Evaluator, load_policy
     from dem_jax.training.checkpointing import CheckpointError
 
     try:
-        task_names(args.tasks, envs.TASKS)
         if args.policy:
             policy = args.policy
         else:
             policy = load_policy(args.checkpoint) if args.checkpoint else tiny_policy(args.resolution)[0]
-    except (ValueError, CheckpointError) as e:
-        p.error(str(e))
+    except CheckpointError as e:
+        sys.exit(f"python -m dem_jax.evaluation.bench: --checkpoint {args.checkpoint}: {e}")
 
     def make_params(i):  # fresh params per repeat, as a training hook sees them
         if args.policy:

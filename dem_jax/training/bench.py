@@ -53,7 +53,9 @@ def run_bench(config, steps: int = 10, warmup: int = 2) -> dict:
             "loss_last": float(m["loss"])}
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked: the config loads with its ``--config.*`` overrides (``overrides``) and passes
+    ``check_config`` (``loaded``: the ConfigDict); anything bad is a usage error (exit 2). Nothing is built."""
     argv = list(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="config[:variant], e.g. dem.py:tiny")
@@ -67,22 +69,30 @@ def main(argv=None) -> int:
             p.error(f"unrecognised argument {a!r}")
         overrides.append(a[len("--config."):])
     import dem_jax  # noqa: F401  (XLA flags before jax starts)
+    from dem_jax.training.config_check import check_config
     from dem_jax.training.config_loader import ConfigKeyError, load_config
     try:
         config = load_config(known.config, overrides)
-    except (ConfigKeyError, FileNotFoundError, ValueError) as e:
+        check_config(config)
+    except (ConfigKeyError, FileNotFoundError, ValueError) as e:  # ConfigError is a ValueError
         p.error(str(e))
     with config.unlocked():
         config.log.progress = False
+    known.overrides, known.loaded = overrides, config
+    return known
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     from dem_jax.training.config_check import ConfigError
     try:
-        result = {"config": known.config, "overrides": overrides,
-                  **run_bench(config, steps=known.steps, warmup=known.warmup)}
-    except ConfigError as e:
-        p.error(str(e))
+        result = {"config": args.config, "overrides": args.overrides,
+                  **run_bench(args.loaded, steps=args.steps, warmup=args.warmup)}
+    except ConfigError as e:  # what only the builders know (an unknown head, a batch the devices do not divide)
+        sys.exit(f"python -m dem_jax.training.bench: {e}")
     print(json.dumps(result, indent=1))
-    if known.json:
-        with open(known.json, "w") as f:
+    if args.json:
+        with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
     return 0
 
