@@ -2,6 +2,7 @@
 import json
 import math
 
+import imageio.v2 as imageio
 import jax
 import numpy as np
 import pytest
@@ -68,6 +69,33 @@ def test_markdown_table_layout(tmp_path):
     assert loaded["tasks"]["OpenDrawer"]["successes"] == 3
     text = paths["markdown"].read_text()
     assert "## Per task" in text and "| OpenDrawer | drawers | 75.0 ± 21.7 (3/4) |" in text
+    assert "![success per task](results.png)" in text and "results.png" not in report.to_markdown(r, envs.CATEGORIES)
+    png = imageio.imread(paths["plot"])
+    assert png.shape[0] > 100 and png.shape[1] == 990 and png.std() > 0  # 9 in x 110 dpi
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json", "results.md", "results.png"]
+
+
+def test_success_plot_bars_follow_the_table_order():
+    from matplotlib.colors import to_hex
+
+    from dem_jax.evaluation import plot
+    r = _result()
+    ax = plot.success_figure(r, envs.CATEGORIES).axes[0]
+    order = plot.ordered_tasks(r, envs.CATEGORIES)
+    cat_order = list(envs.CATEGORIES)
+    assert [r["tasks"][t]["category"] for t in order] == sorted((r["tasks"][t]["category"] for t in order),
+                                                                 key=cat_order.index)
+    ticks = dict(zip(ax.get_yticks(), (t.get_text() for t in ax.get_yticklabels())))
+    assert [ticks[y] for y in sorted(ticks, reverse=True)] == order  # the first task on top
+    bars = ax.patches[:len(order)]
+    width = {ticks[round(b.get_y() + b.get_height() / 2)]: b.get_width() for b in bars}
+    assert width == pytest.approx({t: 100 * r["tasks"][t]["success_rate"] for t in order})
+    colours = {to_hex(b.get_facecolor()) for b in bars}
+    assert len(colours) == len({r["tasks"][t]["category"] for t in order})  # one colour per category
+    assert [t.get_text() for t in ax.figure.legends[0].get_texts()] == [c for c in cat_order
+                                                                    if c in {"drawers", "buttons", "navigation"}]
+    with pytest.raises(ValueError, match="no evaluated tasks"):
+        plot.success_figure(dict(r, tasks={}), envs.CATEGORIES)
 
 
 def test_video_composition_and_mp4(tmp_path):

@@ -95,21 +95,26 @@ def tasks_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def to_markdown(result: dict, categories: Mapping[str, Sequence[str]]) -> str:
-    """Full markdown report of one evaluation: Table I row, per-task table, run settings."""
+def to_markdown(result: dict, categories: Mapping[str, Sequence[str]], image: str | None = None) -> str:
+    """Full markdown report of one evaluation: Table I row, per-task table (after the picture ``image``, a
+    path relative to the report, if given), run settings."""
     cfg = result.get("config", {})
     settings = ", ".join(f"{k}={v}" for k, v in cfg.items())
+    picture = f"![success per task]({image})\n\n" if image else ""
     return (f"# Closed-loop evaluation: {result['policy']}\n\n{settings}\n\n## Table I (success %)\n\n"
-            f"{table_markdown([result], categories)}\n\n## Per task\n\n{tasks_markdown(result)}\n")
+            f"{table_markdown([result], categories)}\n\n## Per task\n\n{picture}{tasks_markdown(result)}\n")
 
 
 def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]]) -> dict:
-    """Write ``results.json`` and ``results.md`` into ``out_dir`` (atomically); returns their paths."""
+    """Write ``results.json``, ``results.png`` (success per task, :mod:`dem_jax.evaluation.plot`) and
+    ``results.md`` (showing the picture) into ``out_dir``, each atomically; returns their paths."""
     from dem_jax.data.lerobot import atomic_write_text
+    from dem_jax.evaluation.plot import write_success_plot
     out = Path(out_dir)
-    paths = {"json": out / "results.json", "markdown": out / "results.md"}
+    paths = {"json": out / "results.json", "plot": out / "results.png", "markdown": out / "results.md"}
     atomic_write_text(paths["json"], json.dumps(result, indent=1, default=json_default) + "\n")
-    atomic_write_text(paths["markdown"], to_markdown(result, categories))
+    write_success_plot(result, paths["plot"], categories)
+    atomic_write_text(paths["markdown"], to_markdown(result, categories, image=paths["plot"].name))
     return paths
 
 
