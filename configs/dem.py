@@ -96,6 +96,7 @@ def get_config(arg=None):
     c.log.progress = True           # tqdm progress bar
     c.log.tensorboard = True        # TensorBoard scalars under <workdir>/tb
     c.log.jsonl = True              # <workdir>/metrics.jsonl
+    c.log.curves = True             # <workdir>/curves.png drawn from it after each checkpoint and at the end
 
     c.eval = ml_collections.ConfigDict()
     c.eval.evaluator = "dem_jax.evaluation.hook:make_training_evaluator"  # "module:factory" ("" = none)
@@ -187,4 +188,5 @@ def _test(c):
     c.log.every = 1
     c.log.progress = False
     c.log.tensorboard = False
+    c.log.curves = False            # tests: no picture per run (tests/test_train_loop.py draws one)
     return c

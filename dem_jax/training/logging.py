@@ -1,8 +1,10 @@
-"""Training logs: a tqdm progress bar (loss, steps/s, ETA), TensorBoard scalars (tensorboardX) and a JSONL file.
+"""Training logs: a tqdm progress bar (loss, steps/s, ETA), TensorBoard scalars (tensorboardX), a JSONL file and
+its picture.
 
 Every ``log_every`` steps :meth:`RunLogger.log` receives host floats; the JSONL file ``<workdir>/metrics.jsonl``
 gets one object per call (``{"step": int, "time": seconds since start, <metric>: float, ...}``) and is appended
-to on resume. Only process 0 writes.
+to on resume. :meth:`RunLogger.draw` (after each checkpoint, and on close) redraws ``<workdir>/curves.png``
+from it (:mod:`dem_jax.training.curves`). Only process 0 writes.
 """
 from __future__ import annotations
 
@@ -23,10 +25,11 @@ class RunLogger:
       total_steps: last step of the run (for the bar and ETA).
       start_step: the step the run (re)starts from.
       progress / tensorboard / jsonl: switch each sink.
+      curves: draw ``curves.png`` from the JSONL file (needs ``jsonl``).
     """
 
     def __init__(self, workdir: str | Path, total_steps: int, start_step: int = 0, progress: bool = True,
-                 tensorboard: bool = True, jsonl: bool = True):
+                 tensorboard: bool = True, jsonl: bool = True, curves: bool = True):
         self.workdir = Path(workdir)
         self.is_main = jax.process_index() == 0
         self.total_steps = total_steps
@@ -39,6 +42,9 @@ class RunLogger:
             from tensorboardX import SummaryWriter
             self.tb = SummaryWriter(str(self.workdir / "tb"))
         self.jsonl = (self.workdir / "metrics.jsonl").open("a") if jsonl and self.is_main else None
+        self.curves = curves and self.jsonl is not None
+        self._closed = False
+        self._logged = self._drawn = 0  # records written / written when last drawn
 
     def log(self, step: int, metrics: dict[str, float]) -> dict[str, float]:
         """Record ``metrics`` at ``step`` (completed steps); adds ``steps_per_s`` and ``eta_s``. Returns them."""
@@ -60,6 +66,7 @@ class RunLogger:
                 rec = {"step": step, "time": now - self.t0, **metrics}
                 self.jsonl.write(json.dumps(rec, allow_nan=True) + "\n")
                 self.jsonl.flush()
+                self._logged += 1
         return metrics
 
     def log_eval(self, step: int, metrics: dict[str, float]) -> None:
@@ -73,13 +80,34 @@ class RunLogger:
             self.jsonl.write(json.dumps({"step": step, "eval": True, **{k: float(v) for k, v in metrics.items()}})
                              + "\n")
             self.jsonl.flush()
+            self._logged += 1
         self.bar.write(f"[eval step {step}] " + ", ".join(f"{k}={float(v):.4g}" for k, v in metrics.items()))
 
     def write(self, msg: str) -> None:
         if self.is_main:
             self.bar.write(msg)
 
+    def draw(self) -> None:
+        """Redraw ``<workdir>/curves.png`` from ``metrics.jsonl`` if this run logged anything since the last
+        drawing; a failure is one warning (and no more drawing), never an error."""
+        if not self.curves or self._logged == self._drawn:
+            return
+        self._drawn = self._logged
+        try:
+            from dem_jax.training.curves import write_curves
+            write_curves(self.workdir)
+        except Exception as e:  # noqa: BLE001  a picture must not stop (or mask the error of) a run
+            self.curves = False
+            self.write(f"[train] could not draw curves.png: {type(e).__name__}: {e} (not tried again this run)")
+
     def close(self) -> None:
+        """Draw the curves once more and close every sink (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.jsonl is not None:
+            self.jsonl.flush()
+            self.draw()
         self.bar.close()
         if self.tb is not None:
             self.tb.close()

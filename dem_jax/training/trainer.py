@@ -135,7 +135,8 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
         source.load_state_dict(r["loader"])
     total = config.total_steps if stop_after is None else min(config.total_steps, stop_after)
     log = RunLogger(workdir, config.total_steps, start, progress=config.log.progress,
-                    tensorboard=config.log.tensorboard, jsonl=config.log.jsonl)
+                    tensorboard=config.log.tensorboard, jsonl=config.log.jsonl,
+                    curves=config.log.get("curves", True))
     counts = count_by_group(params, model.labels)
     log.write(f"[train] {jax.device_count()} devices, mesh {dict(mesh.shape)}, params per group {counts}, "
               + (f"resumed from step {start}" if latest is not None else "from scratch"))
@@ -156,7 +157,6 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
             bad = first_non_finite(m)
             if bad is not None:
                 ckpt.wait()
-                log.close()
                 raise NonFiniteError(s, bad[0], bad[1], last_good)
             losses[s] = float(m["loss"])
             since_save.append(float(m["loss"]))
@@ -197,6 +197,7 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
                 ckpt.save(step, params, opt_state, rng, source.state_dict(), cfg_json, model.norm_stats, best)
                 since_save.clear()
                 last_good = step
+                log.draw()
             if evaluator is not None and step % config.eval.every == 0:
                 log.log_eval(step, evaluator(params, step))
             if out_of_time and step < total:
@@ -212,6 +213,6 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
         ckpt.close()
         if hasattr(source, "close"):
             source.close()
-    log.close()
+        log.close()  # also on an error: the last curves.png, the bar closed
     return {"start_step": start, "end_step": step, "losses": losses, "counts": counts,
             "stopped_by": stopped_by[0] if stopped_by else None}
