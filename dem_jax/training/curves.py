@@ -72,8 +72,10 @@ def curves_figure(train: dict[int, dict], evals: dict[int, dict] | None = None, 
         for i, k in enumerate(keys_):
             steps, vals = _series(records, k)
             colour = f"C{i}"
-            if records is evals:
-                ax.plot(steps, [100 * v for v in vals], marker="o", ms=3, color=colour, label=k[len("success/"):])
+            if records is evals:  # the average bold; tasks and categories thin (a one-task category repeats it)
+                avg = k == "success/average"
+                ax.plot(steps, [100 * v for v in vals], marker="o", ms=3 if avg else 2, linewidth=2 if avg else 0.8,
+                        color="black" if avg else colour, alpha=1.0 if avg else 0.6, label=k[len("success/"):])
                 continue
             smooth = ema(vals, max(1, len(vals) // 20))
             ax.plot(steps, vals, color=colour, alpha=0.25, linewidth=0.8)
@@ -83,8 +85,8 @@ def curves_figure(train: dict[int, dict], evals: dict[int, dict] | None = None, 
         ax.set_title(name if records is not evals else f"{name} (%)", fontsize=9)
         ax.grid(alpha=0.3)
         ax.tick_params(which="both", labelsize=7)
-        if len(keys_) > 1:
-            ax.legend(fontsize=7, frameon=False)
+        if 1 < len(keys_) <= 10:
+            ax.legend(fontsize=6 if records is evals else 7, frameon=False, ncols=2 if len(keys_) > 5 else 1)
     for ax in axes[len(panels):]:
         ax.set_visible(False)
     for ax in axes[max(0, len(panels) - cols):len(panels)]:
