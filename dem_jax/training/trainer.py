@@ -197,9 +197,10 @@ def train(config, workdir: str | Path, overwrite: bool = False, stop_after: int 
                 ckpt.save(step, params, opt_state, rng, source.state_dict(), cfg_json, model.norm_stats, best)
                 since_save.clear()
                 last_good = step
-                log.draw()
             if evaluator is not None and step % config.eval.every == 0:
                 log.log_eval(step, evaluator(params, step))
+            if save:
+                log.draw()  # curves.png up to this step (and its evaluation)
             if out_of_time and step < total:
                 log.write(f"[train] max_minutes={config.max_minutes} reached at step {step}: checkpoint saved, "
                           "stopping (a re-run resumes)")
