@@ -1,6 +1,7 @@
 """Expert rollout video (scene | wrist side by side) and a PNG grid of 8 random kitchens.
 
     python -m envs.view --task OpenDrawer --seed 0 --out docs/media/open_drawer.mp4
+    python -m envs.view --task OpenDrawer --seed 0 --out docs/media/open_drawer.gif   # loops; shows inline on GitHub
     python -m envs.view --grid docs/media/kitchens.png --seed 0
 """
 from __future__ import annotations
@@ -16,9 +17,18 @@ import numpy as np
 from dem_jax.argtypes import int_at_least, parsed_tasks
 
 
+def write_frames(out: str, frames: np.ndarray, fps: int = 20) -> None:
+    """Frames uint8 ``[T, H, W, 3]`` at ``fps`` as an H.264 mp4, or, for a ``.gif`` path, as a looping GIF at
+    ``fps / 2`` (every second frame: a quarter of the size, still smooth at 20 Hz control)."""
+    if str(out).lower().endswith(".gif"):
+        iio.imwrite(out, frames[::2], duration=round(2000 / fps), loop=0, plugin="pillow")
+    else:
+        iio.imwrite(out, frames, fps=fps, codec="libx264", plugin="pyav")
+
+
 def rollout_video(task: str, seed: int, out: str, resolution: int = 128, max_steps: int = 300,
                   tail: int = 10) -> dict:
-    """Writes an mp4 (20 fps) of one expert episode; returns {"success", "steps"}."""
+    """Writes an mp4 (20 fps) or GIF (:func:`write_frames`) of one expert episode; returns {"success", "steps"}."""
     env = envs.make(task, num_worlds=1, resolution=resolution, render=True)
     ex = envs.expert(env)
     s = env.reset(jax.random.PRNGKey(seed))
@@ -33,7 +43,7 @@ def rollout_video(task: str, seed: int, out: str, resolution: int = 128, max_ste
             after += 1
             if after > tail:
                 break
-    iio.imwrite(out, np.stack(frames), fps=20, codec="libx264", plugin="pyav")
+    write_frames(out, np.stack(frames))
     return dict(success=bool(s.metrics["success_ever"][0]), steps=len(frames),
                 instruction=env.instruction(s)[0])
 
@@ -52,7 +62,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out")
+    p.add_argument("--out", help="episode video: .mp4 (20 fps) or .gif (10 fps, loops)")
     p.add_argument("--grid")
     p.add_argument("--resolution", type=int_at_least(8), default=128, help="camera resolution S (S x S px)")
     a = p.parse_args(argv)
