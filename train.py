@@ -44,8 +44,10 @@ def main(argv):
     losses = summary["losses"]
     if losses:
         steps = sorted(losses)
+        curves = os.path.join(workdir, "curves.png")
         print(f"[train] steps {summary['start_step']} -> {summary['end_step']}: loss {losses[steps[0]]:.4f} "
-              f"(step {steps[0]}) -> {losses[steps[-1]]:.4f} (step {steps[-1]}); workdir {workdir}")
+              f"(step {steps[0]}) -> {losses[steps[-1]]:.4f} (step {steps[-1]}); workdir {workdir}"
+              + (f"; curves {curves}" if os.path.exists(curves) else ""))
     import jax
     stats = getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}
     if "peak_bytes_in_use" in stats:

@@ -87,3 +87,15 @@ def test_cli(tmp_path, capsys):
     (tmp_path / "metrics.jsonl").write_text(json.dumps({"step": 5, "loss": 1.0}) + "\n")
     assert curves.main([str(tmp_path), "--out", str(tmp_path / "c.png")]) == 0
     assert imageio.imread(tmp_path / "c.png").std() > 0
+
+
+def test_train_py_names_the_picture(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "train.py"), "--config", "dem.py:test", "--workdir",
+                        str(tmp_path), "--config.total_steps=2", "--config.log.curves=True"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"; curves {tmp_path / 'curves.png'}" in r.stdout and (tmp_path / "curves.png").is_file()
