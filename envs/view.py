@@ -19,7 +19,7 @@ from dem_jax.argtypes import int_at_least, parsed_tasks
 
 def write_frames(out: str, frames: np.ndarray, fps: int = 20) -> None:
     """Frames uint8 ``[T, H, W, 3]`` at ``fps`` as an H.264 mp4, or, for a ``.gif`` path, as a looping GIF at
-    ``fps / 2`` (every second frame: a quarter of the size, still smooth at 20 Hz control)."""
+    ``fps / 2`` (every second frame: half the frames, still smooth at 20 Hz control)."""
     if str(out).lower().endswith(".gif"):
         iio.imwrite(out, frames[::2], duration=round(2000 / fps), loop=0, plugin="pillow")
     else:

@@ -26,6 +26,7 @@ def ordered_tasks(result: dict, categories: Mapping[str, Sequence[str]]) -> list
 def success_figure(result: dict, categories: Mapping[str, Sequence[str]]):
     """A matplotlib ``Figure`` of ``result`` (from :func:`dem_jax.evaluation.evaluate`); see the module doc."""
     from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
     tasks = ordered_tasks(result, categories)
     if not tasks:
         raise ValueError("no evaluated tasks to plot")
@@ -54,7 +55,6 @@ def success_figure(result: dict, categories: Mapping[str, Sequence[str]]):
     ax.grid(axis="x", alpha=0.3)
     for side in ("top", "right"):
         ax.spines[side].set_visible(False)
-    from matplotlib.patches import Patch
     present = [c for c in cats if any(e["category"] == c for e in entries)]
     fig.legend(handles=[Patch(color=colour[c], label=c) for c in present], loc="outside right center",
                fontsize=7.5, frameon=False, title="category", title_fontsize=8)
