@@ -69,6 +69,10 @@ def test_markdown_table_layout(tmp_path):
     assert loaded["tasks"]["OpenDrawer"]["successes"] == 3
     text = paths["markdown"].read_text()
     assert "## Per task" in text and "| OpenDrawer | drawers | 75.0 ± 21.7 (3/4) |" in text
+    cover = next(l for l in text.splitlines() if l.startswith("Average over"))
+    assert cover.startswith("Average over 3 of the 18 tasks; each category pools its evaluated tasks (drawers: "
+                            "OpenDrawer; buttons: TurnOnMicrowave; navigation: NavigateKitchen). Not evaluated: ")
+    assert "SlideDishwasherRack" in cover and "OpenDrawer" not in cover.split("Not evaluated: ")[1]
     assert "![success per task](results.png)" in text and "results.png" not in report.to_markdown(r, envs.CATEGORIES)
     png = imageio.imread(paths["plot"])
     assert png.shape[0] > 100 and png.shape[1] == 990 and png.std() > 0  # 9 in x 110 dpi

@@ -102,7 +102,19 @@ def to_markdown(result: dict, categories: Mapping[str, Sequence[str]], image: st
     settings = ", ".join(f"{k}={v}" for k, v in cfg.items())
     picture = f"![success per task]({image})\n\n" if image else ""
     return (f"# Closed-loop evaluation: {result['policy']}\n\n{settings}\n\n## Table I (success %)\n\n"
-            f"{table_markdown([result], categories)}\n\n## Per task\n\n{picture}{tasks_markdown(result)}\n")
+            f"{table_markdown([result], categories)}\n\n{coverage_line(result, categories)}\n\n"
+            f"## Per task\n\n{picture}{tasks_markdown(result)}\n")
+
+
+def coverage_line(result: dict, categories: Mapping[str, Sequence[str]]) -> str:
+    """Which of the categories' tasks the Table I row covers, e.g. "Average over 8 of the 18 tasks; each
+    category pools its evaluated tasks (drawers: OpenDrawer); not evaluated: ..." (the paper averages all 18)."""
+    known = [t for names in categories.values() for t in names]
+    done = [t for t in known if t in result["tasks"]]
+    missing = [t for t in known if t not in result["tasks"]]
+    pooled = "; ".join(f"{c}: {', '.join(e['tasks'])}" for c, e in result["categories"].items())
+    line = f"Average over {len(done)} of the {len(known)} tasks; each category pools its evaluated tasks ({pooled})."
+    return line + (f" Not evaluated: {', '.join(missing)}." if missing else "")
 
 
 def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]]) -> dict:
