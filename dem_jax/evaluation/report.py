@@ -108,12 +108,13 @@ def to_markdown(result: dict, categories: Mapping[str, Sequence[str]], image: st
 
 def coverage_line(result: dict, categories: Mapping[str, Sequence[str]]) -> str:
     """Which of the categories' tasks the Table I row covers, e.g. "Average over 8 of the 18 tasks; each
-    category pools its evaluated tasks (drawers: OpenDrawer); not evaluated: ..." (the paper averages all 18)."""
+    category pools its evaluated tasks (drawers: OpenDrawer; ...). Not evaluated: CloseFridge, ..." (the paper's
+    average is over all 18)."""
     known = [t for names in categories.values() for t in names]
-    done = [t for t in known if t in result["tasks"]]
     missing = [t for t in known if t not in result["tasks"]]
     pooled = "; ".join(f"{c}: {', '.join(e['tasks'])}" for c, e in result["categories"].items())
-    line = f"Average over {len(done)} of the {len(known)} tasks; each category pools its evaluated tasks ({pooled})."
+    line = (f"Average over {result['average']['tasks']} of the {len(known)} tasks; each category pools its "
+            f"evaluated tasks ({pooled}).")
     return line + (f" Not evaluated: {', '.join(missing)}." if missing else "")
 
 
