@@ -141,8 +141,8 @@ def main(argv=None) -> int:
                           on_task=lambda task, entry: save_task(out, task, entry, settings), progress=True)
     except ValueError as e:
         sys.exit(f"evaluate.py: {e}")
-    paths = write_reports(result, out, envs.CATEGORIES)
-    print(to_markdown(result, envs.CATEGORIES))
+    paths = write_reports(result, out, envs.CATEGORIES, implemented=envs.TASKS)
+    print(to_markdown(result, envs.CATEGORIES, implemented=envs.TASKS))
     print(json.dumps({"totals": result["totals"], "results": {k: str(v) for k, v in paths.items()},
                       "videos": result["videos"]}))
     return 0

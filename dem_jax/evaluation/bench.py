@@ -92,7 +92,7 @@ def main(argv=None) -> int:
         if i == 0 and args.out:
             import envs
             from dem_jax.evaluation import write_reports
-            write_reports(r, args.out, envs.CATEGORIES)
+            write_reports(r, args.out, envs.CATEGORIES, implemented=envs.TASKS)
         host_now, host_peak = _host_mb()
         dev_now, dev_peak = _device_mb()
         lat = [e["policy_ms_median"] for e in r["tasks"].values() if e["policy_ms_median"] is not None]

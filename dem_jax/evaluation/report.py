@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Collection, Mapping, Sequence
 
 
 def binomial_stderr(successes: int, n: int) -> float:
@@ -95,30 +95,37 @@ def tasks_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def to_markdown(result: dict, categories: Mapping[str, Sequence[str]], image: str | None = None) -> str:
-    """Full markdown report of one evaluation: Table I row, per-task table (after the picture ``image``, a
-    path relative to the report, if given), run settings."""
+def to_markdown(result: dict, categories: Mapping[str, Sequence[str]], image: str | None = None,
+                implemented: Collection[str] | None = None) -> str:
+    """Full markdown report of one evaluation: Table I row, the tasks it covers (:func:`coverage_line`),
+    per-task table (after the picture ``image``, a path relative to the report, if given), run settings."""
     cfg = result.get("config", {})
     settings = ", ".join(f"{k}={v}" for k, v in cfg.items())
     picture = f"![success per task]({image})\n\n" if image else ""
     return (f"# Closed-loop evaluation: {result['policy']}\n\n{settings}\n\n## Table I (success %)\n\n"
-            f"{table_markdown([result], categories)}\n\n{coverage_line(result, categories)}\n\n"
+            f"{table_markdown([result], categories)}\n\n{coverage_line(result, categories, implemented)}\n\n"
             f"## Per task\n\n{picture}{tasks_markdown(result)}\n")
 
 
-def coverage_line(result: dict, categories: Mapping[str, Sequence[str]]) -> str:
-    """Which of the categories' tasks the Table I row covers, e.g. "Average over 8 of the 18 tasks; each
-    category pools its evaluated tasks (drawers: OpenDrawer; ...). Not evaluated: CloseFridge, ..." (the paper's
-    average is over all 18)."""
+def coverage_line(result: dict, categories: Mapping[str, Sequence[str]],
+                  implemented: Collection[str] | None = None) -> str:
+    """Which of the categories' tasks the Table I row covers, e.g. "Average over 2 of the 18 tasks; each
+    category pools its evaluated tasks (drawers: OpenDrawer; buttons: TurnOnMicrowave). Not evaluated:
+    OpenCabinet, ... Not implemented yet: CloseFridge, ..." (the paper's average is over all 18). Without
+    ``implemented`` (e.g. ``envs.TASKS``) every missing task is listed as not evaluated."""
     known = [t for names in categories.values() for t in names]
     missing = [t for t in known if t not in result["tasks"]]
+    absent = [t for t in missing if implemented is not None and t not in implemented]
+    skipped = [t for t in missing if t not in absent]
     pooled = "; ".join(f"{c}: {', '.join(e['tasks'])}" for c, e in result["categories"].items())
     line = (f"Average over {result['average']['tasks']} of the {len(known)} tasks; each category pools its "
             f"evaluated tasks ({pooled}).")
-    return line + (f" Not evaluated: {', '.join(missing)}." if missing else "")
+    line += f" Not evaluated: {', '.join(skipped)}." if skipped else ""
+    return line + (f" Not implemented yet: {', '.join(absent)}." if absent else "")
 
 
-def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]]) -> dict:
+def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]],
+                  implemented: Collection[str] | None = None) -> dict:
     """Write ``results.json``, ``results.png`` (success per task, :mod:`dem_jax.evaluation.plot`) and
     ``results.md`` (showing the picture) into ``out_dir``, each atomically; returns their paths."""
     from dem_jax.data.lerobot import atomic_write_text
@@ -127,7 +134,8 @@ def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Se
     paths = {"json": out / "results.json", "plot": out / "results.png", "markdown": out / "results.md"}
     atomic_write_text(paths["json"], json.dumps(result, indent=1, default=json_default) + "\n")
     write_success_plot(result, paths["plot"], categories)
-    atomic_write_text(paths["markdown"], to_markdown(result, categories, image=paths["plot"].name))
+    atomic_write_text(paths["markdown"], to_markdown(result, categories, image=paths["plot"].name,
+                                                       implemented=implemented))
     return paths
 
 
