@@ -44,7 +44,8 @@ def main(argv):
     losses = summary["losses"]
     if losses:
         steps = sorted(losses)
-        curves = os.path.join(workdir, "curves.png")
+        from dem_jax.training.curves import CURVES_FILE
+        curves = os.path.join(workdir, CURVES_FILE)
         print(f"[train] steps {summary['start_step']} -> {summary['end_step']}: loss {losses[steps[0]]:.4f} "
               f"(step {steps[0]}) -> {losses[steps[-1]]:.4f} (step {steps[-1]}); workdir {workdir}"
               + (f"; curves {curves}" if os.path.exists(curves) else ""))

@@ -16,6 +16,7 @@ import math
 import sys
 from pathlib import Path
 
+CURVES_FILE = "curves.png"  # the picture's name inside a workdir (train.py names it in its summary)
 LOSS_KEYS = ("loss", "loss_mf", "raw_mse")  # drawn together in the first panel
 SKIP = {"step", "time", "eta_s", "eval"}  # not curves
 
@@ -106,7 +107,7 @@ def write_curves(workdir: str | Path, out: str | Path | None = None) -> Path:
     train, evals = read_metrics(src)
     buf = io.BytesIO()
     curves_figure(train, evals, title=workdir.name).savefig(buf, format="png")
-    out = Path(out) if out is not None else workdir / "curves.png"
+    out = Path(out) if out is not None else workdir / CURVES_FILE
     atomic_write_bytes(out, buf.getvalue())
     return out
 
