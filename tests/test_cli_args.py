@@ -71,3 +71,14 @@ def test_task_names():
         task_names(" , ", known)
     with pytest.raises(ValueError, match=r"unknown or unimplemented tasks \['CloseFridge', 'Nope'\]"):
         task_names("OpenDrawer,CloseFridge,Nope", known)
+
+
+def test_evaluation_bench_reports_a_policy_it_cannot_build_in_one_line(tmp_path, monkeypatch):
+    """The default tiny policy rejects a resolution off its stride: one line naming the tool, no traceback."""
+    monkeypatch.chdir(tmp_path)
+    from dem_jax.evaluation.bench import main
+    with pytest.raises(SystemExit) as e:
+        main(["--resolution", "24", "--repeats", "1", "--episodes", "1", "--num-envs", "1"])
+    assert isinstance(e.value.code, str), e.value.code
+    assert e.value.code.startswith("python -m dem_jax.evaluation.bench: image_size 24 is not a multiple"), e.value.code
+    assert list(tmp_path.iterdir()) == []

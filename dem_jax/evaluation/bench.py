@@ -76,6 +76,8 @@ def main(argv=None) -> int:
             policy = load_policy(args.checkpoint) if args.checkpoint else tiny_policy(args.resolution)[0]
     except CheckpointError as e:
         sys.exit(f"python -m dem_jax.evaluation.bench: --checkpoint {args.checkpoint}: {e}")
+    except ValueError as e:  # the tiny policy rejects the settings, e.g. a --resolution off its stride
+        sys.exit(f"python -m dem_jax.evaluation.bench: {e}")
 
     def make_params(i):  # fresh params per repeat, as a training hook sees them
         if args.policy:
