@@ -142,6 +142,31 @@ def test_open_cabinet_and_drawer_start_closed(env, state0):
         assert 0.0 <= float(state0.data.qpos[w, env.ids.fix_q[joint]]) <= limit + 1e-6
 
 
+def test_pick_place_drawer_to_counter_init_and_predicate(env, state0):
+    """The drawer starts open with the box in its bin, in front of the counter edge; `on_counter` holds only for a
+    box resting on the counter top (not lifted 3 cm, not with its centre off the slab)."""
+    from envs import kitchen_mjcf as km
+    from envs.tasks import pick_place_drawer_to_counter as pdc
+    w = _world_of(env, state0, "PickPlaceDrawerToCounter")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    opening = float(d.qpos[env.ids.fix_q["drawer"]])
+    assert pdc.OPEN[0] * km.DRAWER_RANGE - 1e-6 <= opening <= km.DRAWER_RANGE + 1e-6
+    bid = env.ids.body["obj"]
+    box, drawer = np.asarray(d.xpos[bid]), np.asarray(d.xpos[env.ids.body["drawer"]])
+    assert 0.445 - opening < box[0] - drawer[0] < km.COUNTER_X - drawer[0], (box, drawer, opening)
+    assert abs(box[1] - drawer[1]) < 0.24 and pdc.DRAWER_FLOOR_Z < box[2] < km.COUNTER_Z - 0.1, box
+    ctx = env.ctx
+    assert not bool(pdc.on_counter(ctx, d, info))
+    half_z = float(info["fields"]["geom_size"][int(env.mjm.body_geomadr[bid]), 2])
+    flat = d.replace(xmat=d.xmat.at[bid].set(jp.eye(3).reshape(d.xmat[bid].shape)))
+    for pos, want in (((0.6, box[1], km.COUNTER_Z + half_z + 0.001), True),
+                      ((0.6, box[1], km.COUNTER_Z + half_z + 0.03), False),
+                      ((km.COUNTER_X - 0.03, box[1], km.COUNTER_Z + half_z + 0.001), False)):
+        moved = flat.replace(xpos=flat.xpos.at[bid].set(jp.array(pos)))
+        assert bool(pdc.on_counter(ctx, moved, info)) is want, pos
+
+
 def test_default_impl_and_env_var(monkeypatch):
     from envs.registry import default_config, default_impl
     monkeypatch.delenv("DEM_JAX_MJX_IMPL", raising=False)

@@ -96,6 +96,11 @@ def test_every_shipped_config_passes_the_range_checks(spec):
     check_config(load_config(spec))
 
 
+def test_mid_config_trains_on_every_implemented_task():
+    import envs
+    assert sorted(load_config("dem.py:mid").data.tasks) == sorted(envs.TASKS)
+
+
 def test_range_checks_name_every_bad_field():
     with pytest.raises(ConfigError) as e:
         check_config(load_config("dem.py:test", ["batch_size=0", "optim.b2=1.0", "model.dispersive_tau=0.0",
