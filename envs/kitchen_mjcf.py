@@ -6,11 +6,11 @@ along y (`SLOTS_Y`); per episode `envs.layout` permutes which fixture is in whic
 per-world `body_pos` (and colours, lights, camera jitter) — the structure never changes, so one jit
 compilation serves all tasks and layouts.
 
-Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z), `sink` (faucet lever
-`faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push button `mw_button` slide),
-`coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet` (wall cabinet over
-the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects: `obj`
-(box, pick-place), `mug`. Later tasks (fridge, dishwasher, toaster oven, kettle, blender, stand
+Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `pan` on one of the 4
+`BURNERS`), `sink` (faucet lever `faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push
+button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
+(wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
+`obj` (box, pick-place), `mug`. Later tasks (fridge, dishwasher, toaster oven, kettle, blender, stand
 mixer) get new slots beyond `SLOTS_Y` (the counter is extended) without changing these bodies.
 """
 from __future__ import annotations
@@ -31,6 +31,10 @@ SLOTS_Y = (-1.2, -0.6, 0.0, 0.6, 1.2)
 COUNTER_FIXTURES = ("stove", "sink", "microwave", "coffee", "prep")
 KNOB_Y = (0.21, 0.07, -0.07, -0.21)   # knob offsets in the stove slot, robot's left to right
 KNOB_NAMES = ("rear left", "front left", "front right", "rear right")
+BURNERS = ((0.66, -0.15), (0.66, 0.15), (0.86, -0.15), (0.86, 0.15))   # burner centres, stove frame (m)
+PAN_Z = 0.026             # pan bottom above the counter top (m; on the burner rings)
+PAN_FLOOR_HALF = (0.09, 0.09, 0.006)   # pan floor half sizes (m); its top is the place surface
+PAN_RIM_H = 0.04          # rim height (m)
 DRAWER_RANGE = 0.30       # m
 DOOR_RANGE = 2.0          # rad (cabinet door), RoboCasa normalises by pi/2
 CAB_INTERIOR = ((0.64, 0.98), (-0.20, 0.20), (1.40, 1.83))  # x, y (slot-relative), z (m)
@@ -87,9 +91,8 @@ def _room(b: _Builder) -> str:
 
 def _stove(b: _Builder) -> str:
     g = [b.box((0.42, -0.3, 0), (WALL_X, 0.3, 0.02), "dark")]
-    for bx in (0.66, 0.86):
-        for by in (-0.15, 0.15):
-            g.append(b.geom("cylinder", (0.09, 0.004), (bx, by, 0.022), "steel", collision.VISUAL))
+    for bx, by in BURNERS:
+        g.append(b.geom("cylinder", (0.09, 0.004), (bx, by, 0.022), "steel", collision.VISUAL))
     for i, ky in enumerate(KNOB_Y):
         g.append(f'<body name="knob{i}" pos="0.5 {ky} 0.02">'
                  f'<joint name="knob{i}" type="hinge" axis="0 0 1" range="-3.1 3.1" damping="0.05" '
@@ -99,6 +102,15 @@ def _stove(b: _Builder) -> str:
                  + b.box((-0.03, -0.006, 0.0), (0.03, 0.006, 0.026), "handle", collision.HANDLE,
                          'friction="1.5 0.05 0.001"')
                  + "</body>")
+    # The pan (PickPlaceCounterToStove) sits on one burner, chosen per episode through its body_pos
+    # (`envs.layout`); its floor collides with objects, its rim is drawn only.
+    (fx, fy, fz), (rh, t) = PAN_FLOOR_HALF, (PAN_RIM_H, 0.006)
+    g.append(f'<body name="pan" pos="{BURNERS[0][0]} {BURNERS[0][1]} {PAN_Z}">'
+             + b.geom("box", (fx, fy, fz), (0, 0, fz), "steel", collision.STATIC)
+             + b.box((-fx, -fy - t, 0), (fx, -fy, rh), "steel") + b.box((-fx, fy, 0), (fx, fy + t, rh), "steel")
+             + b.box((-fx - t, -fy - t, 0), (-fx, fy + t, rh), "steel")
+             + b.box((fx, -fy - t, 0), (fx + t, fy + t, rh), "steel")
+             + "</body>")
     return '<body name="stove" pos="0 0 0.9">' + "\n".join(g) + "</body>"
 
 

@@ -11,6 +11,7 @@ from envs.tasks.navigate_kitchen import NavigateKitchen
 from envs.tasks.open_cabinet import OpenCabinet
 from envs.tasks.open_drawer import OpenDrawer
 from envs.tasks.pick_place_counter_to_cabinet import PickPlaceCounterToCabinet
+from envs.tasks.pick_place_counter_to_stove import PickPlaceCounterToStove
 from envs.tasks.pick_place_drawer_to_counter import PickPlaceDrawerToCounter
 from envs.tasks.turn_off_stove import TurnOffStove
 from envs.tasks.turn_on_microwave import TurnOnMicrowave
@@ -35,7 +36,7 @@ TASKS = {cls.name: cls for cls in (OpenDrawer, TurnOnSinkFaucet, TurnOnMicrowave
                                    NavigateKitchen)}
 TASKS.update({cls.name: cls for cls in (PickPlaceCounterToCabinet, CoffeeSetupMug)})
 TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
-TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter,)})
+TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCounterToStove)})
 
 
 def _task(name):

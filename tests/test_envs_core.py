@@ -167,6 +167,34 @@ def test_pick_place_drawer_to_counter_init_and_predicate(env, state0):
         assert bool(pdc.on_counter(ctx, moved, info)) is want, pos
 
 
+def test_pick_place_counter_to_stove_init_and_predicate(env, state0):
+    """The pan stands on the layout's burner, the box on the counter beside the stove; `in_pan` holds only for a box
+    resting on the pan floor within 7 cm of its centre (not lifted 3 cm, not 8 cm off)."""
+    from envs import kitchen_mjcf as km
+    from envs import layout
+    from envs.tasks import pick_place_counter_to_stove as pcs
+    w = _world_of(env, state0, "PickPlaceCounterToStove")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    pan, stove = np.asarray(d.xpos[env.ids.body["pan"]]), np.asarray(d.xpos[env.ids.body["stove"]])
+    assert min(np.abs(pan[:2] - stove[:2] - np.asarray(b)).max() for b in km.BURNERS) < 1e-5, (pan, stove)
+    np.testing.assert_allclose(np.asarray(info["goal"][5:7]), pan[:2], atol=0.016)  # the expert's place point
+    bid = env.ids.body["obj"]
+    box = np.asarray(d.xpos[bid])
+    assert km.COUNTER_X < box[0] < 0.55 and 0.3 < abs(box[1] - stove[1]) < 0.45, (box, stove)
+    assert not bool(pcs.in_pan(env.ctx, d, info))
+    half_z = float(info["fields"]["geom_size"][int(env.mjm.body_geomadr[bid]), 2])
+    top = np.asarray(pcs.pan_top(env.ctx, d))
+    flat = d.replace(xmat=d.xmat.at[bid].set(jp.eye(3).reshape(d.xmat[bid].shape)))
+    for off, want in (((0.03, -0.02, 0.001), True), ((0.0, 0.0, 0.03), False), ((0.08, 0.0, 0.001), False)):
+        moved = flat.replace(xpos=flat.xpos.at[bid].set(jp.asarray(top + np.array(off) + [0, 0, half_z])))
+        assert bool(pcs.in_pan(env.ctx, moved, info)) is want, off
+    # every burner comes up over a few layouts
+    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
+        jax.random.split(jax.random.PRNGKey(3), 32))
+    assert set(np.asarray(lays["pan_burner"]).tolist()) == set(range(len(km.BURNERS)))
+
+
 def test_default_impl_and_env_var(monkeypatch):
     from envs.registry import default_config, default_impl
     monkeypatch.delenv("DEM_JAX_MJX_IMPL", raising=False)
