@@ -8,6 +8,9 @@ fields (geom_rgba, geom_size, lights). Camera 0 = scene (robot-mounted), camera 
 """
 from __future__ import annotations
 
+import collections
+import weakref
+
 import jax
 import jax.numpy as jp
 import mujoco
@@ -15,6 +18,13 @@ from mujoco import mjx
 
 #: Per-world model fields the ray tracer reads (geom_size: the pick object's size, for the BVH and the hits).
 RENDER_FIELDS = ("geom_rgba", "geom_size", "light_diffuse")
+
+#: Render contexts of the last Renderers that were garbage-collected. A render runs asynchronously and finds
+#: its context by key when it starts, so a Renderer dropped right after dispatching one (`envs.make(...).reset(key)`
+#: on a temporary env) would free the context under it (Warp's FFI callback fails with a KeyError); these stay
+#: alive until RETIRED_KEPT newer ones have been dropped.
+RETIRED_KEPT = 2
+_retired: collections.deque = collections.deque(maxlen=RETIRED_KEPT)
 
 
 class Renderer:
@@ -32,6 +42,7 @@ class Renderer:
             mjm=mjm, nworld=num_worlds, cam_res=(resolution, resolution), use_textures=False,
             use_shadows=False, render_rgb=True, render_depth=False, enabled_geom_groups=[0, 1],
             background_color=(0.6, 0.7, 0.8, 1.0))
+        weakref.finalize(self, _retired.append, self.rc)
 
     def _warp_data(self):
         mjm = self.mjm

@@ -123,6 +123,30 @@ def test_renderer_draws_the_pick_object_at_its_worlds_size(env, state0):
     assert np.abs(img[2] - img[0]).sum(-1).astype(bool).sum() > 10  # pixels the larger box covers
 
 
+def test_a_dropped_renderer_finishes_the_render_in_flight(env, state0):
+    """A Renderer collected right after dispatching a render (a temporary env) must not free the context the
+    asynchronous ray tracer looks up when it starts: the render here waits behind a few matmuls, and the
+    Renderer is gone before it runs (Warp's FFI callback raised KeyError (key, -1) before the fix)."""
+    import gc
+
+    from envs.render import Renderer
+    fields = jax.tree.map(lambda x: x[:2], state0.info["fields"])
+    d = state0.data
+    poses = [x[:2] for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat)]
+    big = jp.ones((1000, 1000), jp.float32)
+    r = Renderer(env.mjm, 2, RES)
+
+    def late(big, fields, *poses):   # the render's inputs depend on the matmuls, so it starts after them
+        delay = jp.sum(jax.lax.fori_loop(0, 6, lambda i, m: jp.tanh(m @ m / 1000.0), big)) * 0.0
+        return r(fields, poses[0] + delay, *poses[1:])
+    f = jax.jit(late)
+    first = np.asarray(f(big, fields, *poses))   # compiles
+    out = f(big, fields, *poses)
+    del f, r, late
+    gc.collect()
+    np.testing.assert_array_equal(np.asarray(out), first)
+
+
 def test_turn_off_stove_init_and_predicate(env, state0):
     from envs import kitchen_mjcf as km
     from envs.tasks import turn_off_stove as tos
