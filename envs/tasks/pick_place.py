@@ -9,11 +9,16 @@ for the OBJECT centre and become ee targets through the measured ee-object offse
 do not bias the placement). The ee target is a carrot at most STEP ahead (bounded speed with a
 load). During the lift the gripper pitches (about the finger axis) from down to `pitch` (rad).
 
+`BoxTask` is the base of the tasks that move the box `obj` with this expert (success = the task's
+`in_target` and the gripper far).
+
 goal layout used by the expert (f32 [8]): [0] gain, [1:4] initial object centre (m, world),
 [4] gripper yaw for the grasp (rad, world), [5:7] place xy for the object centre (m, world),
 [7] noise scale on the ee deltas.
 """
 from __future__ import annotations
+
+import abc
 
 import jax
 import jax.numpy as jp
@@ -134,3 +139,30 @@ def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset
     close = (~released) & (near | (in_hand & (gap < OPEN_GAP)))
 
     return base.ee_action(ctx, d, target, mat, close, gain, rng, noise)
+
+
+class BoxTask(base.Task):
+    """A pick-and-place task on the box `obj` with the shared `expert`.
+
+    Success: `in_target` (the task's predicate on privileged state) and the gripper far (ee > 0.25 m from
+    the box, RoboCasa's "gripper far"). Subclasses set the expert's heights (m, box centre), carry pitch (rad)
+    and retreat offset (m, world), and implement `init` and `in_target`.
+    """
+
+    category = "pick-and-place"
+    place_z = 0.0            # box centre at release (m)
+    carry_z = 0.0            # box centre while carrying (m)
+    pitch = 0.0              # gripper pitch while carrying (rad)
+    retreat = (-0.30, 0.0, 0.12)   # ee retreat point relative to the place point (m)
+
+    @abc.abstractmethod
+    def in_target(self, ctx, d, info):
+        """bool: the box is where the task wants it."""
+
+    def success(self, ctx, d, info):
+        far = base.gripper_far(ctx, d, d.xpos[ctx.ids.body["obj"]], 0.25)
+        return self.in_target(ctx, d, info) & far
+
+    def expert(self, ctx, d, info, rng):
+        return expert(ctx, d, info, rng, "obj", self.place_z, self.carry_z, self.pitch, jp.asarray(self.retreat),
+                      self.in_target(ctx, d, info))

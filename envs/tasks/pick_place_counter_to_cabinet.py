@@ -12,6 +12,8 @@ goal: see `envs.tasks.pick_place` ([0] gain, [1:4] initial box centre, [4] grasp
 """
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jp
 
@@ -20,10 +22,10 @@ from envs.tasks import base, pick_place
 
 MARGIN = 0.05                     # m, RoboCasa's tolerance around the interior box
 SHELF_Z = km.CAB_INTERIOR[2][0]   # cabinet floor (m)
-PITCH = jp.deg2rad(30.0)
+PITCH = math.radians(30.0)
 CARRY_Z = SHELF_Z + 0.10          # box centre while carrying in (m)
 PLACE_Z = SHELF_Z + 0.055         # box centre at release (m): bottom ~1 cm above the shelf
-RETREAT = jp.array([-0.32, 0.0, 0.05])
+RETREAT = (-0.32, 0.0, 0.05)
 
 
 def interior(ctx, d):
@@ -40,10 +42,10 @@ def in_cabinet(ctx, d, info):
     return jp.all((pts > lo - MARGIN) & (pts < hi + MARGIN))
 
 
-class PickPlaceCounterToCabinet(base.Task):
+class PickPlaceCounterToCabinet(pick_place.BoxTask):
     name = "PickPlaceCounterToCabinet"
-    category = "pick-and-place"
     horizon = 750
+    place_z, carry_z, pitch, retreat = PLACE_Z, CARRY_Z, PITCH, RETREAT
     templates = ("Pick the box from the counter and place it in the cabinet.",)
 
     def init(self, ctx, rng, layout, qpos0):
@@ -69,10 +71,5 @@ class PickPlaceCounterToCabinet(base.Task):
                                     yaw, place)
         return qpos, goal, jp.int32(0)
 
-    def success(self, ctx, d, info):
-        far = base.gripper_far(ctx, d, d.xpos[ctx.ids.body["obj"]], 0.25)
-        return in_cabinet(ctx, d, info) & far
-
-    def expert(self, ctx, d, info, rng):
-        return pick_place.expert(ctx, d, info, rng, "obj", PLACE_Z, CARRY_Z, PITCH, RETREAT,
-                                 in_cabinet(ctx, d, info))
+    def in_target(self, ctx, d, info):
+        return in_cabinet(ctx, d, info)

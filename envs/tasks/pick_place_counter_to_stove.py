@@ -23,7 +23,7 @@ TOUCH = 0.006                      # m: box bottom within this of the pan floor 
 PAN_TOP_Z = km.COUNTER_Z + km.PAN_Z + 2 * km.PAN_FLOOR_HALF[2]   # pan floor top (m, world)
 CARRY_Z = PAN_TOP_Z + 0.11         # box centre while carrying over the rim (m)
 PLACE_Z = PAN_TOP_Z + 0.05         # box centre at release (m): bottom ~1.5 cm above the pan floor
-RETREAT = jp.array([-0.30, 0.0, 0.12])
+RETREAT = (-0.30, 0.0, 0.12)
 
 
 def pan_top(ctx, d):
@@ -40,10 +40,10 @@ def in_pan(ctx, d, info):
     return near & (jp.abs(jp.min(pts[:, 2]) - top[2]) < TOUCH)
 
 
-class PickPlaceCounterToStove(base.Task):
+class PickPlaceCounterToStove(pick_place.BoxTask):
     name = "PickPlaceCounterToStove"
-    category = "pick-and-place"
     horizon = 600
+    place_z, carry_z, retreat = PLACE_Z, CARRY_Z, RETREAT
     templates = ("Pick the box from the counter and place it in the pan.",)
 
     def init(self, ctx, rng, layout, qpos0):
@@ -69,9 +69,5 @@ class PickPlaceCounterToStove(base.Task):
         goal = pick_place.make_goal(k[9], obj.at[2].set(km.COUNTER_Z + km.OBJ_HALF[2]), obj_yaw, yaw, place)
         return qpos, goal, jp.int32(0)
 
-    def success(self, ctx, d, info):
-        far = base.gripper_far(ctx, d, d.xpos[ctx.ids.body["obj"]], 0.25)
-        return in_pan(ctx, d, info) & far
-
-    def expert(self, ctx, d, info, rng):
-        return pick_place.expert(ctx, d, info, rng, "obj", PLACE_Z, CARRY_Z, 0.0, RETREAT, in_pan(ctx, d, info))
+    def in_target(self, ctx, d, info):
+        return in_pan(ctx, d, info)

@@ -22,7 +22,7 @@ TOUCH = 0.006                        # m: box bottom within this of the counter 
 DRAWER_FLOOR_Z = 0.635               # drawer bin floor top (m, `kitchen_mjcf._drawer`)
 CARRY_Z = km.COUNTER_Z + 0.10        # box centre while carrying over the counter edge (m)
 PLACE_Z = km.COUNTER_Z + 0.05        # box centre at release (m): bottom ~1.5 cm above the counter
-RETREAT = jp.array([-0.30, 0.0, 0.12])
+RETREAT = (-0.30, 0.0, 0.12)
 OPEN = (0.9, 1.0)                    # drawer start opening (fraction of km.DRAWER_RANGE)
 
 
@@ -35,10 +35,10 @@ def on_counter(ctx, d, info):
     return over & (jp.abs(jp.min(pts[:, 2]) - km.COUNTER_Z) < TOUCH)
 
 
-class PickPlaceDrawerToCounter(base.Task):
+class PickPlaceDrawerToCounter(pick_place.BoxTask):
     name = "PickPlaceDrawerToCounter"
-    category = "pick-and-place"
     horizon = 750
+    place_z, carry_z, retreat = PLACE_Z, CARRY_Z, RETREAT
     templates = ("Pick the box from the drawer and place it on the counter.",)
 
     def init(self, ctx, rng, layout, qpos0):
@@ -62,10 +62,5 @@ class PickPlaceDrawerToCounter(base.Task):
                                     yaw, place)
         return qpos, goal, jp.int32(0)
 
-    def success(self, ctx, d, info):
-        far = base.gripper_far(ctx, d, d.xpos[ctx.ids.body["obj"]], 0.25)
-        return on_counter(ctx, d, info) & far
-
-    def expert(self, ctx, d, info, rng):
-        return pick_place.expert(ctx, d, info, rng, "obj", PLACE_Z, CARRY_Z, 0.0, RETREAT,
-                                 on_counter(ctx, d, info))
+    def in_target(self, ctx, d, info):
+        return on_counter(ctx, d, info)
