@@ -38,6 +38,8 @@ PAN_RIM_H = 0.04          # rim height (m)
 DRAWER_RANGE = 0.30       # m
 DOOR_RANGE = 2.0          # rad (cabinet door), RoboCasa normalises by pi/2
 CAB_INTERIOR = ((0.64, 0.98), (-0.20, 0.20), (1.40, 1.83))  # x, y (slot-relative), z (m)
+DRAWER_BIN = ((0.445, 0.90), (-0.24, 0.24), (0.635, 0.76))  # drawer inside at joint 0: x, y (slot-relative),
+                                                            # z (floor top, wall top) (m); opening moves it by -x
 OBJ_HALF = (0.025, 0.025, 0.035)   # nominal pick object half size (m)
 MUG_HALF = (0.032, 0.032, 0.045)
 COFFEE_SITE = (0.77, 0.0, 0.012)  # mug receptacle site in the coffee slot frame (m)
@@ -181,14 +183,15 @@ def _cabinet(b: _Builder) -> str:
 
 
 def _drawer(b: _Builder) -> str:
+    (x0, x1), (y0, y1), (z0, z1) = DRAWER_BIN
     g = ['<body name="drawer" pos="0 0 0">'
          f'<joint name="drawer" type="slide" axis="-1 0 0" range="0 {DRAWER_RANGE}" damping="5" '
          'frictionloss="1"/>'
          '<inertial pos="0.65 0 0.7" mass="1" diaginertia="0.02 0.02 0.02"/>'
          + b.box((0.42, -0.26, 0.60), (0.445, 0.26, 0.84), "cabinet")
-         + b.box((0.445, -0.24, 0.62), (0.90, 0.24, 0.635), "dark", collision.STATIC)
-         + b.box((0.445, -0.25, 0.62), (0.90, -0.24, 0.76), "dark", collision.STATIC)
-         + b.box((0.445, 0.24, 0.62), (0.90, 0.25, 0.76), "dark", collision.STATIC)
+         + b.box((x0, y0, z0 - 0.015), (x1, y1, z0), "dark", collision.STATIC)
+         + b.box((x0, y0 - 0.01, z0 - 0.015), (x1, y0, z1), "dark", collision.STATIC)
+         + b.box((x0, y1, z0 - 0.015), (x1, y1 + 0.01, z1), "dark", collision.STATIC)
          + b.box((0.375, -0.008, 0.70), (0.39, 0.008, 0.80), "handle", collision.HANDLE)
          + b.box((0.39, -0.008, 0.70), (0.42, 0.008, 0.715), "handle")
          + b.box((0.39, -0.008, 0.785), (0.42, 0.008, 0.80), "handle")

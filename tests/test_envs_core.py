@@ -178,8 +178,9 @@ def test_pick_place_drawer_to_counter_init_and_predicate(env, state0):
     assert pdc.OPEN[0] * km.DRAWER_RANGE - 1e-6 <= opening <= km.DRAWER_RANGE + 1e-6
     bid = env.ids.body["obj"]
     box, drawer = np.asarray(d.xpos[bid]), np.asarray(d.xpos[env.ids.body["drawer"]])
-    assert 0.445 - opening < box[0] - drawer[0] < km.COUNTER_X - drawer[0], (box, drawer, opening)
-    assert abs(box[1] - drawer[1]) < 0.24 and pdc.DRAWER_FLOOR_Z < box[2] < km.COUNTER_Z - 0.1, box
+    (x0, _), (_, y1), (z0, _) = km.DRAWER_BIN
+    assert x0 - opening < box[0] - drawer[0] < km.COUNTER_X - drawer[0], (box, drawer, opening)
+    assert abs(box[1] - drawer[1]) < y1 and z0 < box[2] < km.COUNTER_Z - 0.1, box
     ctx = env.ctx
     assert not bool(pdc.on_counter(ctx, d, info))
     half_z = float(info["fields"]["geom_size"][int(env.mjm.body_geomadr[bid]), 2])

@@ -55,6 +55,11 @@ def corners(d, bid, half):
     return d.xpos[bid] + (signs * half) @ d.xmat[bid].reshape(3, 3).T
 
 
+def bottom_z(ctx, d, info, body: str):
+    """Height (m, world) of the lowest bounding-box corner of `body` (a box: first geom, this episode's size)."""
+    return jp.min(corners(d, ctx.ids.body[body], obj_half(ctx, info, body))[:, 2])
+
+
 def grasp_yaw(obj_yaw, robot_yaw):
     """Gripper yaw (rad): the object's yaw modulo pi/2, brought within pi/4 of the robot's yaw."""
     rel = obj_yaw - robot_yaw

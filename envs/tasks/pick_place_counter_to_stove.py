@@ -33,11 +33,9 @@ def pan_top(ctx, d):
 
 def in_pan(ctx, d, info):
     """The box rests in the pan: lowest corner within TOUCH of the floor top, centre within IN_PAN in xy."""
-    bid = ctx.ids.body["obj"]
-    pts = pick_place.corners(d, bid, pick_place.obj_half(ctx, info, "obj"))
     top = pan_top(ctx, d)
-    near = jp.linalg.norm((d.xpos[bid] - top)[:2]) < IN_PAN
-    return near & (jp.abs(jp.min(pts[:, 2]) - top[2]) < TOUCH)
+    near = jp.linalg.norm((d.xpos[ctx.ids.body["obj"]] - top)[:2]) < IN_PAN
+    return near & (jp.abs(pick_place.bottom_z(ctx, d, info, "obj") - top[2]) < TOUCH)
 
 
 class PickPlaceCounterToStove(pick_place.BoxTask):

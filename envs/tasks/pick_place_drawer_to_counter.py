@@ -19,7 +19,7 @@ from envs import kitchen_mjcf as km
 from envs.tasks import base, pick_place
 
 TOUCH = 0.006                        # m: box bottom within this of the counter top counts as contact
-DRAWER_FLOOR_Z = 0.635               # drawer bin floor top (m, `kitchen_mjcf._drawer`)
+DRAWER_FLOOR_Z = km.DRAWER_BIN[2][0]   # drawer bin floor top (m)
 CARRY_Z = km.COUNTER_Z + 0.10        # box centre while carrying over the counter edge (m)
 PLACE_Z = km.COUNTER_Z + 0.05        # box centre at release (m): bottom ~1.5 cm above the counter
 RETREAT = (-0.30, 0.0, 0.12)
@@ -28,11 +28,9 @@ OPEN = (0.9, 1.0)                    # drawer start opening (fraction of km.DRAW
 
 def on_counter(ctx, d, info):
     """The box touches the counter top: lowest corner within TOUCH of it, centre over the slab."""
-    bid = ctx.ids.body["obj"]
-    pts = pick_place.corners(d, bid, pick_place.obj_half(ctx, info, "obj"))
-    c = d.xpos[bid]
+    c = d.xpos[ctx.ids.body["obj"]]
     over = (c[0] > km.COUNTER_X) & (c[0] < km.WALL_X) & (jp.abs(c[1]) < 1.5)
-    return over & (jp.abs(jp.min(pts[:, 2]) - km.COUNTER_Z) < TOUCH)
+    return over & (jp.abs(pick_place.bottom_z(ctx, d, info, "obj") - km.COUNTER_Z) < TOUCH)
 
 
 class PickPlaceDrawerToCounter(pick_place.BoxTask):
@@ -51,8 +49,8 @@ class PickPlaceDrawerToCounter(pick_place.BoxTask):
         qpos = qpos.at[ctx.ids.fix_q["drawer"]].set(opening)
         qpos = base.park_objects(ctx, qpos, layout, k[4])
         # Box on the drawer floor, in the part in front of the counter edge (it drops < 1 cm at the
-        # first steps); the bin's inside spans x 0.445..0.90 - opening, y +-0.24 (m).
-        front = 0.445 - opening
+        # first steps); the bin's inside (km.DRAWER_BIN) moves by -opening along x.
+        front = km.DRAWER_BIN[0][0] - opening
         obj = jp.array([front + base.uniform(k[5], 0.07, 0.13), y + base.uniform(k[6], -0.10, 0.10),
                         DRAWER_FLOOR_Z + 0.042])
         obj_yaw = base.uniform(k[7], -jp.pi, jp.pi)
