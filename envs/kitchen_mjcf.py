@@ -10,8 +10,10 @@ Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `p
 `BURNERS`), `sink` (faucet lever `faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push
 button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
-`obj` (box, pick-place), `mug`. Later tasks (fridge, dishwasher, toaster oven, kettle, blender, stand
-mixer) get new slots beyond `SLOTS_Y` (the counter is extended) without changing these bodies.
+`obj` (box, pick-place), `mug`. Beyond the slots, the counter goes on (drawn only: no object goes there) to
+`SIDE_Y`, where small appliances stand: `kettle` (switch lever `kettle_switch`, hinge about y; its xy per episode).
+At the other end stands the `fridge` (door `fridge_door`, hinge about z on its counter side). Later tasks
+(dishwasher, toaster oven, blender, stand mixer) get places beyond `SLOTS_Y` too, without changing these bodies.
 """
 from __future__ import annotations
 
@@ -43,6 +45,15 @@ DRAWER_BIN = ((0.445, 0.90), (-0.24, 0.24), (0.635, 0.76))  # drawer inside at j
 OBJ_HALF = (0.025, 0.025, 0.035)   # nominal pick object half size (m)
 MUG_HALF = (0.032, 0.032, 0.045)
 COFFEE_SITE = (0.77, 0.0, 0.012)  # mug receptacle site in the coffee slot frame (m)
+SIDE_Y = (1.5, 2.1)       # the side counter beyond the slots (y range, m): small appliances
+KETTLE_XY = ((0.66, 0.78), (1.68, 1.92))   # kettle centre ranges (x, y; m), drawn per episode
+SWITCH = (-0.07, 0.21, 0.25)   # kettle switch hinge (x, z in the kettle frame; m), its rest tilt up (rad)
+SWITCH_LEVER = 0.06       # switch lever length toward the robot (m)
+SWITCH_RANGE = 0.35       # switch travel (rad); "on" at >= 0.95 of it
+FRIDGE = ((0.32, 1.0), (-2.18, -1.52), 1.80)   # fridge cabinet x, y ranges and height (m); its door hinges at
+                                               # (x0, y1) and swings its free edge (-y) toward the robot (-x)
+FRIDGE_DOOR = (0.04, 0.04, 1.76)   # door thickness, bottom and top above the floor (m)
+FRIDGE_RANGE = 1.6        # door travel (rad); RoboCasa normalises by pi/2
 
 # Palette slots: geoms sharing a slot share a random colour per episode.
 PALETTE = ("floor", "wall", "counter", "cabinet", "handle", "steel", "dark", "appliance",
@@ -79,15 +90,19 @@ def _look_at(pos, target) -> str:
     return " ".join(f"{v:.4f}" for v in (*x, *y))
 
 
+def _counter_run(b: _Builder, y0: float, y1: float, top=collision.VISUAL) -> list:
+    """A run of counter from y0 to y1 (m): top (collision class `top`), cabinet front, toe kick, backsplash."""
+    return [b.box((COUNTER_X, y0, COUNTER_Z - 0.04), (WALL_X, y1, COUNTER_Z), "counter", top),
+            b.box((COUNTER_X + 0.05, y0, 0.1), (WALL_X, y1, COUNTER_Z - 0.04), "cabinet"),
+            b.box((COUNTER_X + 0.09, y0, 0), (WALL_X, y1, 0.1), "dark"),
+            b.box((WALL_X - 0.01, y0, COUNTER_Z), (WALL_X, y1, COUNTER_Z + 0.5), "accent")]
+
+
 def _room(b: _Builder) -> str:
     b.palette["floor"] = "floor"
     g = ['<geom name="floor" type="plane" size="4 4 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
-         b.box((WALL_X, -1.6, 0), (WALL_X + 0.05, 1.6, 2.4), "wall"),
-         b.box((COUNTER_X, -1.5, COUNTER_Z - 0.04), (WALL_X, 1.5, COUNTER_Z), "counter",
-               collision.STATIC),
-         b.box((COUNTER_X + 0.05, -1.5, 0.1), (WALL_X, 1.5, COUNTER_Z - 0.04), "cabinet"),
-         b.box((COUNTER_X + 0.09, -1.5, 0), (WALL_X, 1.5, 0.1), "dark"),
-         b.box((WALL_X - 0.01, -1.5, COUNTER_Z), (WALL_X, 1.5, COUNTER_Z + 0.5), "accent")]
+         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, SIDE_Y[1] + 0.1, 2.4), "wall"),
+         *_counter_run(b, -1.5, 1.5, collision.STATIC)]
     return "\n".join(g)
 
 
@@ -199,6 +214,47 @@ def _drawer(b: _Builder) -> str:
     return "\n".join(g)
 
 
+def _side(b: _Builder) -> str:
+    """The side counter (drawn only) and the kettle on it."""
+    (y0, y1), (sx, sz, tilt) = SIDE_Y, SWITCH
+    g = [*_counter_run(b, y0, y1),
+         f'<body name="kettle" pos="{np.mean(KETTLE_XY[0])} {np.mean(KETTLE_XY[1])} {COUNTER_Z}">',
+         b.geom("cylinder", (0.085, 0.01), (0, 0, 0.01), "dark", collision.VISUAL),
+         b.geom("cylinder", (0.07, 0.095), (0, 0, 0.115), "steel", collision.VISUAL),
+         b.geom("cylinder", (0.045, 0.008), (0, 0, 0.218), "dark", collision.VISUAL),
+         b.box((0.06, -0.012, 0.15), (0.115, 0.012, 0.175), "steel"),        # spout, toward the wall
+         b.box((-0.125, -0.012, 0.06), (-0.105, 0.012, 0.20), "dark"),       # handle, toward the robot
+         b.box((-0.125, -0.012, 0.19), (-0.06, 0.012, 0.205), "dark"),
+         b.box((-0.125, -0.012, 0.05), (-0.06, 0.012, 0.07), "dark"),
+         f'<body name="kettle_switch" pos="{sx} 0 {sz}" euler="0 {tilt} 0">'
+         f'<joint name="kettle_switch" type="hinge" axis="0 -1 0" range="0 {SWITCH_RANGE}" stiffness="0.5" '
+         'damping="0.01" armature="0.0005"/>'
+         f'<inertial pos="{-SWITCH_LEVER / 2} 0 0.006" mass="0.02" diaginertia="1e-6 1e-6 1e-6"/>'
+         + b.box((-SWITCH_LEVER, -0.012, 0), (0, 0.012, 0.012), "accent", collision.HANDLE)
+         + "</body></body>"]
+    return "\n".join(g)
+
+
+def _fridge(b: _Builder) -> str:
+    """A fridge beyond the counter's -y end. Its door panel collides with the fingers (pushed closed)."""
+    (x0, x1), (y0, y1), h = FRIDGE
+    t, zb, zt = FRIDGE_DOOR
+    w = y1 - y0 - 0.01
+    g = [b.box((x0, y0, 0), (x1, y1, h), "appliance"),
+         b.box((x0 + 0.01, y1, 0), (x1, y1 + 0.02, COUNTER_Z), "dark"),      # gap strip to the counter
+         f'<body name="fridge_door" pos="{x0} {y1} 0">'
+         f'<joint name="fridge_door" type="hinge" axis="0 0 -1" range="0 {FRIDGE_RANGE}" damping="8" '
+         'frictionloss="0.5"/>'
+         f'<inertial pos="{-t / 2} {-w / 2} {(zb + zt) / 2}" mass="3" diaginertia="0.8 0.8 0.1"/>'
+         + b.box((-t, -w, zb), (0, 0, zt), "appliance", collision.HANDLE)
+         + b.box((-t - 0.035, -w + 0.04, 0.95), (-t - 0.02, -w + 0.055, 1.40), "handle")
+         + b.box((-t - 0.02, -w + 0.04, 0.95), (-t, -w + 0.055, 0.965), "handle")
+         + b.box((-t - 0.02, -w + 0.04, 1.385), (-t, -w + 0.055, 1.40), "handle")
+         + b.box((-t - 0.001, -w, 1.05), (-t, 0, 1.06), "dark")             # freezer line
+         + "</body>"]
+    return "\n".join(g)
+
+
 def _objects(b: _Builder) -> str:
     o = ('<body name="obj" pos="0.55 0 0.95"><freejoint name="obj"/>'
          + b.geom("box", OBJ_HALF, (0, 0, 0), "object", collision.OBJECT,
@@ -233,7 +289,7 @@ def build(timestep: float = 0.01) -> Kitchen:
     root = robot.robosuite_assets()
     assets = "".join(f'<mesh name="{n}" file="{os.path.join(root, p)}"/>' for n, p in meshes)
     fixtures = "\n".join([_room(b), _stove(b), _sink(b), _microwave(b), _coffee(b), _prep(b),
-                          _cabinet(b), _drawer(b), _objects(b)])
+                          _cabinet(b), _drawer(b), _side(b), _fridge(b), _objects(b)])
     xml = f"""<mujoco model="dem_kitchen">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{timestep}" integrator="implicitfast" iterations="6" ls_iterations="8">

@@ -7,9 +7,9 @@
   light_diffuse, cam_pos / cam_quat (scene camera jitter);
 - layout: what tasks need to know — `slot` int32 [5] (slot index of each counter fixture in
   kitchen_mjcf.COUNTER_FIXTURES order), `fixture_y` f32 [5] (m), `drawer_y`, `cabinet_y` (m), `pan_burner`
-  int32 (index into kitchen_mjcf.BURNERS).
+  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy` f32 [2] (m).
 The wall cabinet always hangs over the prep slot; the drawer sits under a random slot; the pan stands on a
-random burner.
+random burner; the kettle stands anywhere in `kitchen_mjcf.KETTLE_XY` on the side counter.
 """
 from __future__ import annotations
 
@@ -54,6 +54,10 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     # The pan's burner from a key of its own (fold_in), so the other draws are those of the kitchen without it.
     pan_burner = jax.random.randint(jax.random.fold_in(rng, len(ks)), (), 0, len(km.BURNERS)).astype(jp.int32)
     body_pos = body_pos.at[ids.body["pan"], :2].set(jp.asarray(km.BURNERS, jp.float32)[pan_burner])
+    (kx0, kx1), (ky0, ky1) = km.KETTLE_XY   # ... and the kettle's place from another
+    kettle_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 1), (2,), minval=jp.array([kx0, ky0]),
+                                   maxval=jp.array([kx1, ky1]))
+    body_pos = body_pos.at[ids.body["kettle"], :2].set(kettle_xy)
 
     base = jp.asarray(_PAL_BASE)
     pal = jp.clip(base + jax.random.uniform(ks[2], base.shape, minval=-1, maxval=1)
@@ -90,5 +94,6 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     fields = dict(body_pos=body_pos, geom_rgba=geom_rgba, geom_size=geom_size,
                   geom_rbound=geom_rbound, geom_aabb=geom_aabb, light_pos=light_pos, light_dir=light_dir,
                   light_diffuse=light_diffuse, cam_pos=cam_pos, cam_quat=cam_quat)
-    layout = dict(slot=slot, fixture_y=fixture_y, drawer_y=drawer_y, cabinet_y=prep_y, pan_burner=pan_burner)
+    layout = dict(slot=slot, fixture_y=fixture_y, drawer_y=drawer_y, cabinet_y=prep_y, pan_burner=pan_burner,
+                  kettle_xy=kettle_xy)
     return fields, layout

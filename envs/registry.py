@@ -6,6 +6,7 @@ import os
 import jax
 
 from envs.env import KitchenEnv
+from envs.tasks.close_fridge import CloseFridge
 from envs.tasks.coffee_setup_mug import CoffeeSetupMug
 from envs.tasks.navigate_kitchen import NavigateKitchen
 from envs.tasks.open_cabinet import OpenCabinet
@@ -14,6 +15,7 @@ from envs.tasks.pick_place_counter_to_cabinet import PickPlaceCounterToCabinet
 from envs.tasks.pick_place_counter_to_stove import PickPlaceCounterToStove
 from envs.tasks.pick_place_drawer_to_counter import PickPlaceDrawerToCounter
 from envs.tasks.turn_off_stove import TurnOffStove
+from envs.tasks.turn_on_electric_kettle import TurnOnElectricKettle
 from envs.tasks.turn_on_microwave import TurnOnMicrowave
 from envs.tasks.turn_on_sink_faucet import TurnOnSinkFaucet
 
@@ -37,6 +39,7 @@ TASKS = {cls.name: cls for cls in (OpenDrawer, TurnOnSinkFaucet, TurnOnMicrowave
 TASKS.update({cls.name: cls for cls in (PickPlaceCounterToCabinet, CoffeeSetupMug)})
 TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
 TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCounterToStove)})
+TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle, CloseFridge)})
 
 
 def _task(name):

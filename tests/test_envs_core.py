@@ -31,7 +31,7 @@ def test_registry_and_categories():
         assert name in envs.CATEGORIES[cls.category]
         assert envs.default_config(name)["horizon"] == cls.horizon
     with pytest.raises(ValueError, match="not implemented"):
-        envs.make("CloseFridge")
+        envs.make("SlideDishwasherRack")
     with pytest.raises(ValueError, match="unknown"):
         envs.make("Nope")
     with pytest.raises(ValueError, match="overrides"):
@@ -218,6 +218,58 @@ def test_pick_place_counter_to_stove_init_and_predicate(env, state0):
     lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
         jax.random.split(jax.random.PRNGKey(3), 32))
     assert set(np.asarray(lays["pan_burner"]).tolist()) == set(range(len(km.BURNERS)))
+
+
+def test_turn_on_electric_kettle_init_and_latch(env, state0):
+    """The kettle stands at the layout's place on the side counter, its lever up; the latch sets only past 0.95 of
+    the lever's travel and then holds; over a few layouts the kettle moves about its whole range."""
+    from envs import kitchen_mjcf as km
+    from envs import layout
+    from envs.tasks import turn_on_electric_kettle as tek
+    w = _world_of(env, state0, "TurnOnElectricKettle")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    kettle = np.asarray(d.xpos[env.ids.body["kettle"]])
+    np.testing.assert_allclose(kettle[:2], np.asarray(info["layout"]["kettle_xy"]), atol=1e-6)
+    (x0, x1), (y0, y1) = km.KETTLE_XY
+    assert x0 <= kettle[0] <= x1 and y0 <= kettle[1] <= y1 and km.SIDE_Y[0] < y0 and y1 < km.SIDE_Y[1]
+    assert float(tek.switch_on(env.ctx, d)) < 0.95 and not bool(info["latch"])
+    top = np.asarray(tek.press_point(env.ctx, d))
+    assert top[0] < kettle[0] - 0.1 and abs(top[1] - kettle[1]) < 1e-5 and top[2] > km.COUNTER_Z + 0.2, top
+    task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["kettle_switch"]
+    for travel, want in ((0.90, False), (0.96, True)):
+        pressed = d.replace(qpos=d.qpos.at[adr].set(travel * km.SWITCH_RANGE))
+        assert bool(task.latch(env.ctx, pressed, info)) is want, travel
+    assert bool(task.latch(env.ctx, d, dict(info, latch=jp.bool_(True))))  # latched stays latched
+    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
+        jax.random.split(jax.random.PRNGKey(3), 32))
+    xy = np.asarray(lays["kettle_xy"])
+    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
+
+
+def test_close_fridge_init_and_predicate(env, state0):
+    """The fridge door starts 0.5-1.1 rad open with its free edge toward the robot, whose gripper starts in front of
+    the door's outer face; success holds only at <= 0.005 of pi/2 open."""
+    from envs import ik
+    from envs import kitchen_mjcf as km
+    from envs.tasks import close_fridge as cf
+    w = _world_of(env, state0, "CloseFridge")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    adr = env.ids.fix_q["fridge_door"]
+    q = float(d.qpos[adr])
+    assert 0.5 <= q <= 1.1, q
+    face = np.asarray(cf.face_point(env.ctx, d, q, 0.0))
+    assert face[0] < km.FRIDGE[0][0] - 0.1, face  # opened toward the robot
+    closed = np.asarray(cf.face_point(env.ctx, d, 0.0, 0.0))
+    np.testing.assert_allclose(closed[:2], [km.FRIDGE[0][0] - km.FRIDGE_DOOR[0], km.FRIDGE[1][1] - cf.RADIUS],
+                               atol=1e-5)
+    normal = np.array([-np.cos(q), np.sin(q), 0.0])
+    assert (np.asarray(ik.ee_pose(d, env.ids)[0]) - face) @ normal > 0.03  # the gripper is outside the door
+    task = env.tasks[int(info["task_id"])]
+    assert not bool(task.success(env.ctx, d, info))
+    for angle, want in ((0.007, True), (0.0, True), (0.012, False)):
+        assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(angle)), info)) is want, angle
 
 
 def test_default_impl_and_env_var(monkeypatch):
