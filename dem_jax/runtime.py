@@ -3,6 +3,11 @@
 * `--xla_cpu_use_fusion_emitters=false`: without it XLA:CPU makes MJX kinematics cost grow
   exponentially with kinematic-chain depth (see docs/performance.md). Set only when no GPU/TPU
   plugin is installed (or JAX_PLATFORMS=cpu): the CUDA plugin's XLA aborts on unknown CPU flags.
+* A CPU thread pool of at least `MIN_CPU_THREADS` threads (``PJRT_NPROC``; a value you set is kept). jaxlib
+  0.10's LAPACK kernels (the batched Cholesky MJX factors with, LU solves) split their batch over XLA:CPU's
+  pool and wait on it from inside it: once every pool thread waits so, the process hangs at 0 % CPU for
+  good. With one thread per core, 2 such kernels at once are enough on a 2-core machine (`envs.bench` hung
+  there); a larger pool makes it take `MIN_CPU_THREADS` at once.
 * A persistent compilation cache (``$DEM_JAX_CACHE`` or ``~/.cache/dem_jax/xla``) so repeated
   test runs and CLIs do not recompile.
 """
@@ -12,6 +17,7 @@ import os
 import sys
 
 _FLAG = "--xla_cpu_use_fusion_emitters=false"
+MIN_CPU_THREADS = 8
 
 
 def _accelerator_plugin_installed() -> bool:
@@ -37,6 +43,8 @@ def configure() -> None:
             print("dem_jax: jax was imported before dem_jax/envs; set XLA_FLAGS="
                   f"{_FLAG} yourself for fast MJX on CPU.", file=sys.stderr)
         os.environ["XLA_FLAGS"] = (flags + " " + _FLAG).strip()
+    if cpu_only and not (os.environ.get("PJRT_NPROC") or os.environ.get("NPROC")):
+        os.environ["PJRT_NPROC"] = str(max(MIN_CPU_THREADS, os.cpu_count() or 1))
     cache = os.environ.get("DEM_JAX_CACHE", os.path.expanduser("~/.cache/dem_jax/xla"))
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")

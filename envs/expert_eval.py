@@ -21,8 +21,8 @@ def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | 
     """Expert success over ``seeds`` kitchens, run as batches of ``batch`` worlds (default: one batch).
 
     Batch b resets with ``PRNGKey(seed + 2b)`` and draws expert noise from ``PRNGKey(seed + 2b + 1)``,
-    the key chain ``evaluate.py --policy expert --num-envs <batch>`` uses. Keep ``batch`` small (16) on
-    CPU: XLA:CPU has been seen to stall in its thread pool on 32-200-world steps.
+    the key chain ``evaluate.py --policy expert --num-envs <batch>`` uses. On CPU, batches beyond 16 used to
+    stall XLA:CPU's thread pool; `dem_jax.runtime` sizes the pool against that (docs/kitchen.md).
     """
     batch = min(batch or seeds, seeds)
     if seeds % batch:
