@@ -5,7 +5,7 @@ Ours springs back up (0.35 rad travel, 2 cm at its tip), so the event is latched
 kettle stands on the side counter (`kitchen_mjcf.SIDE_Y`) at a random place; its lever sits on top of the
 handle, pointing at the robot. Expert: closed gripper pointing down: above the lever's tip, down onto it,
 push it to its stop, lift off.
-goal: [0] expert gain, [1] push depth below the lever's top at rest (m).
+goal: [0] expert gain, [1] push depth below the lever's press point (m).
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from envs.tasks import base
 PRESS_AT = 0.012           # contact point from the lever's tip, along it (m)
 GAIN = (0.30, 0.45)        # expert ee gain range
 NOISE = 0.02               # expert action noise scale
-PUSH = 0.04                # press target below the lever's top at rest (m): past the stop
+PUSH = 0.04                # press target below the lever's press point (m): past its stop
 ALIGNED = 0.012            # xy error (m) below which the gripper goes down onto the lever
 
 
