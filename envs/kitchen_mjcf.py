@@ -12,8 +12,9 @@ button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `pre
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
 `obj` (box, pick-place), `mug`. Beyond the slots, the counter goes on (drawn only: no object goes there) to
 `SIDE_Y`, where small appliances stand: `kettle` (switch lever `kettle_switch`, hinge about y; its xy per episode).
-At the other end stands the `fridge` (door `fridge_door`, hinge about z on its counter side). Later tasks
-(dishwasher, toaster oven, blender, stand mixer) get places beyond `SLOTS_Y` too, without changing these bodies.
+At the other end stands the `fridge` (door `fridge_door`, hinge about z on its counter side; no task uses it yet:
+docs/kitchen.md says why CloseFridge waits). Later tasks (dishwasher, toaster oven, blender, stand mixer) get places
+beyond `SLOTS_Y` too, without changing these bodies.
 """
 from __future__ import annotations
 
