@@ -4,10 +4,10 @@
   exponentially with kinematic-chain depth (see docs/performance.md). Set only when no GPU/TPU
   plugin is installed (or JAX_PLATFORMS=cpu): the CUDA plugin's XLA aborts on unknown CPU flags.
 * A CPU thread pool of at least `MIN_CPU_THREADS` threads (``PJRT_NPROC``; a value you set is kept). jaxlib
-  0.10's LAPACK kernels (the batched Cholesky MJX factors with, LU solves) split their batch over XLA:CPU's
-  pool and wait on it from inside it: once every pool thread waits so, the process hangs at 0 % CPU for
-  good. With one thread per core, 2 such kernels at once are enough on a 2-core machine (`envs.bench` hung
-  there); a larger pool makes it take `MIN_CPU_THREADS` at once.
+  0.10's batched LAPACK kernels (Cholesky, which MJX's solver uses; LU) split their batch over XLA:CPU's
+  pool and wait for it from inside a pool thread: once every pool thread waits so, the process hangs at
+  0 % CPU for good. With one thread per core, 2 such kernels at once are enough on a 2-core machine
+  (`envs.bench` hung there); with `MIN_CPU_THREADS` threads it takes that many at once.
 * A persistent compilation cache (``$DEM_JAX_CACHE`` or ``~/.cache/dem_jax/xla``) so repeated
   test runs and CLIs do not recompile.
 """

@@ -2,8 +2,8 @@
 
 jaxlib 0.10's LAPACK kernels (batched Cholesky, as in MJX's solver; LU) split their batch over the pool and wait
 for it from inside one of its threads. With a pool of one thread per core (2 here), four such kernels in one
-program hang the process at 0 % CPU for good (the script below: 2/2 runs hung with ``PJRT_NPROC=2``; it finishes
-in ~4 s with the pool dem_jax sets).
+program hang the process at 0 % CPU for good (the script below hung in 8 of 9 runs with ``PJRT_NPROC=2``; it
+finishes in ~4 s with the pool dem_jax sets).
 """
 import os
 import subprocess
