@@ -6,7 +6,7 @@ articulated fixture parts (doors, drawers, knobs) are held by joint limits inste
 Only boxes and planes collide, so every pair is one MJX implements (no box-cylinder or meshes).
 """
 STATIC = 'contype="1" conaffinity="0" group="0"'   # counters, shelves, floor, drawer bin, tray
-HANDLE = 'contype="2" conaffinity="0" group="0"'   # handles, knobs, levers, button, fridge door panel
+HANDLE = 'contype="2" conaffinity="0" group="0"'   # handles, knobs, levers, button, fridge handle bar
 OBJECT = 'contype="4" conaffinity="5" group="0"'   # free objects: meet static and objects
 GRIPPER = 'contype="8" conaffinity="6" group="0"'  # finger boxes: meet handles and objects
 VISUAL = 'contype="0" conaffinity="0" group="1"'   # rendered only

@@ -12,8 +12,8 @@ button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `pre
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
 `obj` (box, pick-place), `mug`. Beyond the slots, the counter goes on (drawn only: no object goes there) to
 `SIDE_Y`, where small appliances stand: `kettle` (switch lever `kettle_switch`, hinge about y; its xy per episode).
-At the other end stands the `fridge` (door `fridge_door`, hinge about z on its counter side; no task uses it yet:
-docs/kitchen.md says why CloseFridge waits). Later tasks (dishwasher, toaster oven, blender, stand mixer) get places
+At the other end stands the `fridge` (door `fridge_door`, hinge about z on its counter side; only its handle bar
+`FRIDGE_BAR` collides). Later tasks (dishwasher, toaster oven, blender, stand mixer) get places
 beyond `SLOTS_Y` too, without changing these bodies.
 """
 from __future__ import annotations
@@ -50,11 +50,14 @@ SIDE_Y = (1.5, 2.1)       # the side counter beyond the slots (y range, m): smal
 KETTLE_XY = ((0.66, 0.78), (1.68, 1.92))   # kettle centre ranges (x, y; m), drawn per episode
 SWITCH = (-0.07, 0.21, 0.25)   # kettle switch hinge (x, z in the kettle frame; m), its rest tilt up (rad)
 SWITCH_LEVER = 0.06       # switch lever length toward the robot (m)
+SWITCH_THICK = 0.012      # switch lever thickness (m): its top face is this above the hinge
 SWITCH_RANGE = 0.35       # switch travel (rad); "on" at >= 0.95 of it
 FRIDGE = ((0.32, 1.0), (-2.18, -1.52), 1.80)   # fridge cabinet x, y ranges and height (m); its door hinges at
                                                # (x0, y1) and swings its free edge (-y) toward the robot (-x)
 FRIDGE_DOOR = (0.04, 0.04, 1.76)   # door thickness, bottom and top above the floor (m)
 FRIDGE_RANGE = 1.6        # door travel (rad); RoboCasa normalises by pi/2
+FRIDGE_BAR = (0.035, 0.0175, 0.95, 1.40)   # handle bar: its outer face's distance in front of the door's outer
+                                           # face, half width, bottom, top (m); centred 0.0475 m in from the free edge
 
 # Palette slots: geoms sharing a slot share a random colour per episode.
 PALETTE = ("floor", "wall", "counter", "cabinet", "handle", "steel", "dark", "appliance",
@@ -231,15 +234,17 @@ def _side(b: _Builder) -> str:
          f'<joint name="kettle_switch" type="hinge" axis="0 -1 0" range="0 {SWITCH_RANGE}" stiffness="0.5" '
          'damping="0.01" armature="0.0005"/>'
          f'<inertial pos="{-SWITCH_LEVER / 2} 0 0.006" mass="0.02" diaginertia="1e-6 1e-6 1e-6"/>'
-         + b.box((-SWITCH_LEVER, -0.012, 0), (0, 0.012, 0.012), "accent", collision.HANDLE)
+         + b.box((-SWITCH_LEVER, -0.012, 0), (0, 0.012, SWITCH_THICK), "accent", collision.HANDLE)
          + "</body></body>"]
     return "\n".join(g)
 
 
 def _fridge(b: _Builder) -> str:
-    """A fridge beyond the counter's -y end. Its door panel collides with the fingers (pushed closed)."""
+    """A fridge beyond the counter's -y end. Only the door's vertical handle bar collides with the fingers (the panel
+    is drawn only, so flailing rarely shuts the door; CloseFridge pushes the bar)."""
     (x0, x1), (y0, y1), h = FRIDGE
     t, zb, zt = FRIDGE_DOOR
+    bar, hw, zb0, zb1 = FRIDGE_BAR
     w = y1 - y0 - 0.01
     g = [b.box((x0, y0, 0), (x1, y1, h), "appliance"),
          b.box((x0 + 0.01, y1, 0), (x1, y1 + 0.02, COUNTER_Z), "dark"),      # gap strip to the counter
@@ -247,10 +252,10 @@ def _fridge(b: _Builder) -> str:
          f'<joint name="fridge_door" type="hinge" axis="0 0 -1" range="0 {FRIDGE_RANGE}" damping="8" '
          'frictionloss="0.5"/>'
          f'<inertial pos="{-t / 2} {-w / 2} {(zb + zt) / 2}" mass="3" diaginertia="0.8 0.8 0.1"/>'
-         + b.box((-t, -w, zb), (0, 0, zt), "appliance", collision.HANDLE)
-         + b.box((-t - 0.035, -w + 0.04, 0.95), (-t - 0.02, -w + 0.055, 1.40), "handle")
-         + b.box((-t - 0.02, -w + 0.04, 0.95), (-t, -w + 0.055, 0.965), "handle")
-         + b.box((-t - 0.02, -w + 0.04, 1.385), (-t, -w + 0.055, 1.40), "handle")
+         + b.box((-t, -w, zb), (0, 0, zt), "appliance")
+         + b.box((-t - bar, -w + 0.0475 - hw, zb0), (-t - 0.02, -w + 0.0475 + hw, zb1), "handle", collision.HANDLE)
+         + b.box((-t - 0.02, -w + 0.04, zb0), (-t, -w + 0.055, zb0 + 0.015), "handle")
+         + b.box((-t - 0.02, -w + 0.04, zb1 - 0.015), (-t, -w + 0.055, zb1), "handle")
          + b.box((-t - 0.001, -w, 1.05), (-t, 0, 1.06), "dark")             # freezer line
          + "</body>"]
     return "\n".join(g)

@@ -6,6 +6,7 @@ import os
 import jax
 
 from envs.env import KitchenEnv
+from envs.tasks.close_fridge import CloseFridge
 from envs.tasks.coffee_setup_mug import CoffeeSetupMug
 from envs.tasks.navigate_kitchen import NavigateKitchen
 from envs.tasks.open_cabinet import OpenCabinet
@@ -38,7 +39,7 @@ TASKS = {cls.name: cls for cls in (OpenDrawer, TurnOnSinkFaucet, TurnOnMicrowave
 TASKS.update({cls.name: cls for cls in (PickPlaceCounterToCabinet, CoffeeSetupMug)})
 TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
 TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCounterToStove)})
-TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle,)})
+TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle, CloseFridge)})
 
 
 def _task(name):

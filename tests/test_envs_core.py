@@ -247,6 +247,38 @@ def test_turn_on_electric_kettle_init_and_latch(env, state0):
     assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
 
 
+def test_close_fridge_init_bar_and_predicate(env, state0):
+    """The fridge door starts 0.5-1.1 rad open with its free edge toward the robot, whose gripper starts in front of
+    the handle bar; the bar is the door's only collider; success holds only at <= 0.005 of pi/2 open."""
+    from envs import collision, ik
+    from envs import kitchen_mjcf as km
+    from envs.tasks import close_fridge as cf
+    w = _world_of(env, state0, "CloseFridge")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    adr = env.ids.fix_q["fridge_door"]
+    q = float(d.qpos[adr])
+    assert 0.5 <= q <= 1.1, q
+    bar = np.asarray(cf.bar_point(env.ctx, d, q, 0.0))
+    assert bar[0] < km.FRIDGE[0][0] - 0.2, bar  # opened toward the robot
+    closed = np.asarray(cf.bar_point(env.ctx, d, 0.0, 0.0))
+    np.testing.assert_allclose(closed[:2], [km.FRIDGE[0][0] - km.FRIDGE_DOOR[0] - km.FRIDGE_BAR[0],
+                                            km.FRIDGE[1][1] - cf.RADIUS], atol=1e-5)
+    normal = np.array([-np.cos(q), np.sin(q), 0.0])
+    assert (np.asarray(ik.ee_pose(d, env.ids)[0]) - bar) @ normal > 0.03  # the gripper is outside the door
+    # the door body's only colliding geom is the bar, and the bar's outer face is where bar_point puts it
+    door = env.ids.body["fridge_door"]
+    hits = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == door and env.mjm.geom_contype[g]]
+    assert len(hits) == 1 and env.mjm.geom_contype[hits[0]] == int(collision.HANDLE.split('"')[1]), hits
+    g = hits[0]
+    assert abs(env.mjm.geom_pos[g][0] - env.mjm.geom_size[g][0] + km.FRIDGE_DOOR[0] + km.FRIDGE_BAR[0]) < 1e-9
+    assert abs(env.mjm.geom_pos[g][1] + cf.RADIUS) < 1e-9 and env.mjm.geom_size[g][2] > 0.2
+    task = env.tasks[int(info["task_id"])]
+    assert not bool(task.success(env.ctx, d, info))
+    for angle, want in ((0.007, True), (0.0, True), (0.012, False)):
+        assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(angle)), info)) is want, angle
+
+
 def test_default_impl_and_env_var(monkeypatch):
     from envs.registry import default_config, default_impl
     monkeypatch.delenv("DEM_JAX_MJX_IMPL", raising=False)

@@ -31,7 +31,7 @@ def switch_on(ctx, d):
 def press_point(ctx, d):
     """World position [3] of the lever's top surface, PRESS_AT from its tip (m)."""
     b = ctx.ids.body["kettle_switch"]
-    return d.xpos[b] + d.xmat[b] @ jp.array([PRESS_AT - km.SWITCH_LEVER, 0.0, 0.012])
+    return d.xpos[b] + d.xmat[b] @ jp.array([PRESS_AT - km.SWITCH_LEVER, 0.0, km.SWITCH_THICK])
 
 
 class TurnOnElectricKettle(base.Task):
