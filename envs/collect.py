@@ -17,6 +17,9 @@ on a GPU, then overlap each other and the other tasks' rollouts.
 Resumable: a re-run continues from the episodes already committed; batch numbers (hence seeds)
 continue from meta/collect.json and the stored episodes, so no episode is repeated. Finished tasks
 get meta/stats.json. Everything the env must provide is the `envs` contract of docs/interfaces.md.
+meta/collect.json also records the kitchen model's fingerprint (`kitchen_mjcf.Kitchen.fingerprint`): a re-run
+refuses to add episodes to a dataset recorded on another kitchen (their images would not match), and
+``dataset_kitchen`` lets the trainer warn about a dataset from an older kitchen.
 """
 from __future__ import annotations
 
@@ -31,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dem_jax.argtypes import float_at_least, int_at_least, parsed_tasks
+from dem_jax.data.errors import DatasetError
 from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
 from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
 from dem_jax.data.writer import DatasetWriter, kitchen_features
@@ -123,6 +127,26 @@ def _step_hook(bar, batch: int, horizon: int):
     return hook
 
 
+def dataset_kitchen(root: str | Path) -> str | None:
+    """The kitchen fingerprint a collected dataset was recorded on (meta/collect.json), "" when it was collected
+    before fingerprints were recorded, None when it was not collected by envs.collect."""
+    path = Path(root) / "meta" / "collect.json"
+    return str(read_json(path).get("kitchen") or "") if path.is_file() else None
+
+
+def _check_kitchen(state_path: Path, recorded: str | None, kitchen: str | None, have: int, want: int) -> None:
+    """Refuses to append episodes to a dataset recorded on another kitchen model; notes a finished stale one."""
+    if kitchen is None or have == 0 or recorded == kitchen:
+        return
+    what = (f"its {have} episodes were recorded on kitchen model {recorded or '(older, not recorded)'}, the "
+            f"current kitchen is {kitchen} (envs/kitchen_mjcf.py changed since)")
+    if have < want:
+        raise DatasetError(state_path, f"{what}: new episodes would not match them; collect into another --out "
+                           "directory or delete this dataset", field="kitchen")
+    print(f"[collect] note: {state_path.parent.parent}: {what}; it is complete, so nothing is added",
+          file=sys.stderr)
+
+
 def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution: int,
                  seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto",
                  max_batches: int | None = None, progress: bool = True,
@@ -148,6 +172,10 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
     next_batch = max([int(saved.get("next_batch", 0))] +
                      [int(r.get("batch", -1)) + 1 for r in writer.episodes])
     worlds = int(saved.get("worlds", 0))
+    kitchen = getattr(getattr(env, "kit", None), "fingerprint", None)   # None: an env without a kitchen model
+    _check_kitchen(state_path, str(saved.get("kitchen") or ""), kitchen, writer.num_episodes, episodes)
+    if kitchen is not None and not writer.num_episodes:   # recorded before the first episode (a crash may follow)
+        atomic_write_text(state_path, json.dumps({**saved, "kitchen": kitchen}))
     start_eps, t0 = writer.num_episodes, time.time()
     bar = _progress(episodes, min(start_eps, episodes), task, position) if progress else None
     base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
@@ -164,7 +192,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
             next_batch += 1
             batches += 1
             atomic_write_text(state_path, json.dumps({"next_batch": next_batch, "worlds": worlds,
-                                                      "episodes": writer.num_episodes}))
+                                                      "episodes": writer.num_episodes, "kitchen": kitchen}))
             if bar:
                 bar.write(f"{task}: batch {next_batch - 1}: kept {kept}/{n}; "
                           f"{writer.num_episodes} episodes from {worlds} worlds", file=sys.stderr)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import os
 
 import mujoco
@@ -280,9 +281,13 @@ SCENE_CAM_TARGET = (0.75, -0.05, 0.95)
 
 @dataclasses.dataclass(frozen=True)
 class Kitchen:
-    """The compiled kitchen: MuJoCo model plus palette slot of every kitchen geom (-1 = robot)."""
+    """The compiled kitchen: MuJoCo model plus palette slot of every kitchen geom (-1 = robot), and `fingerprint`:
+    12 hex digits of the SHA-256 of its MJCF (mesh paths relative to robosuite's assets, so the same on every
+    machine). Any change to the scene's geometry, colours, joints or physics options changes it; collected datasets
+    record it (envs/collect.py) so that data from an older kitchen is not mixed with or mistaken for current data."""
     mj_model: mujoco.MjModel
     geom_palette: np.ndarray   # int32 [ngeom]
+    fingerprint: str
 
 
 @functools.lru_cache(maxsize=4)
@@ -318,4 +323,5 @@ def build(timestep: float = 0.01) -> Kitchen:
     pal = np.full((m.ngeom,), -1, np.int32)
     for name, slot in b.palette.items():
         pal[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)] = PALETTE.index(slot)
-    return Kitchen(mj_model=m, geom_palette=pal)
+    digest = hashlib.sha256(xml.replace(root, "<robosuite assets>").encode()).hexdigest()[:12]
+    return Kitchen(mj_model=m, geom_palette=pal, fingerprint=digest)

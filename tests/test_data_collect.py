@@ -201,3 +201,50 @@ def test_workers_surface_a_failing_task_and_reject_bad_counts(tmp_path, monkeypa
     assert (tmp_path / "OpenDrawer" / "meta" / "collect.json").is_file()  # the other tasks' batches kept
     with pytest.raises(SystemExit):
         collect.main(["--workers", "0", "--out", str(tmp_path)])
+
+
+def test_resume_refuses_another_kitchen_model(tmp_path, capsys):
+    """meta/collect.json records the kitchen's fingerprint; a re-run on another kitchen may not append episodes
+    (it may leave a finished dataset alone, with a note), and the trainer warns about such a dataset."""
+    from types import SimpleNamespace
+
+    from dem_jax.data.errors import DatasetError
+    from dem_jax.training.data import stale_kitchen_datasets
+    from envs import kitchen_mjcf
+
+    env = FakeEnv()
+    env.kit = SimpleNamespace(fingerprint="aaaaaaaaaaaa")
+    collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=3, resolution=16, progress=False)
+    root = tmp_path / "OpenDrawer"
+    assert collect.dataset_kitchen(root) == "aaaaaaaaaaaa"
+    env.kit = SimpleNamespace(fingerprint="bbbbbbbbbbbb")
+    with pytest.raises(DatasetError, match="recorded on kitchen model aaaaaaaaaaaa, the current kitchen is bbbb"):
+        collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=6, resolution=16, progress=False)
+    assert len(_episodes(root)) == 3
+    s = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=3, resolution=16, progress=False)
+    assert s["new_episodes"] == 0 and "it is complete, so nothing is added" in capsys.readouterr().err
+    # a dataset collected before fingerprints were recorded
+    state = root / "meta/collect.json"
+    state.write_text(json.dumps({k: v for k, v in json.loads(state.read_text()).items() if k != "kitchen"}))
+    assert collect.dataset_kitchen(root) == ""
+    with pytest.raises(DatasetError, match=r"kitchen model \(older, not recorded\)"):
+        collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=6, resolution=16, progress=False)
+    assert collect.dataset_kitchen(tmp_path) is None  # not a collected dataset
+
+    assert stale_kitchen_datasets([root, tmp_path]) == [root]
+    assert "1 of 1 datasets were recorded on another kitchen model" in capsys.readouterr().out
+    state.write_text(json.dumps({"kitchen": kitchen_mjcf.build().fingerprint}))
+    assert stale_kitchen_datasets([root]) == [] and "warning" not in capsys.readouterr().out
+
+
+def test_kitchen_fingerprint_follows_the_model_not_the_install_path(tmp_path, monkeypatch):
+    from envs import kitchen_mjcf, robot
+
+    fp = kitchen_mjcf.build().fingerprint
+    assert len(fp) == 12 and int(fp, 16) >= 0
+    assert kitchen_mjcf.build.__wrapped__().fingerprint == fp
+    assert kitchen_mjcf.build.__wrapped__(timestep=0.005).fingerprint != fp   # another physics option
+    link = tmp_path / "assets"
+    link.symlink_to(robot.robosuite_assets())
+    monkeypatch.setattr(robot, "robosuite_assets", lambda: str(link))
+    assert kitchen_mjcf.build.__wrapped__().fingerprint == fp   # the same model from another install path

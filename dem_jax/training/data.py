@@ -9,6 +9,8 @@ std); ``instructions[i]`` the text of ``task_index`` i (every language token is 
 * ``"synthetic"`` - :class:`dem_jax.training.synthetic_data.SyntheticSource` (tests, benchmark);
 * ``"lerobot"``   - the kitchen demonstrations under ``data.dataset_dir`` (the dem_jax.data loader). With
   ``data.generate_if_missing`` and no dataset yet, the scripted experts first collect them (envs/collect.py).
+  Datasets that envs.collect recorded on another kitchen model than the current one get a warning
+  (``stale_kitchen_datasets``): their images show an older scene than the evaluation env renders.
 """
 from __future__ import annotations
 
@@ -51,6 +53,7 @@ def _lerobot(config, per_process_batch: int):
                                     "(python -m envs.collect) or set --config.data.generate_if_missing=True "
                                     "with data.tasks")
         generate_demos(config, missing)
+    stale_kitchen_datasets(dataset_dirs(config))
     from dem_jax.data.loader import DataLoader
     # Multi-host: each process draws its own permutation (seed offset by the process index).
     source = DataLoader([str(p) for p in dataset_dirs(config)], batch_size=per_process_batch, horizon=d.chunk,
@@ -60,6 +63,31 @@ def _lerobot(config, per_process_batch: int):
         raise ValueError(f"data.num_cameras={d.num_cameras} but the loader yields {len(source.cameras)} cameras")
     instructions = list(source.instructions)
     return source, source.stats(), instructions, instructions
+
+
+def stale_kitchen_datasets(dirs) -> list[Path]:
+    """The datasets among ``dirs`` that envs.collect recorded on another kitchen model than the current one
+    (``envs.kitchen_mjcf.Kitchen.fingerprint``), with a warning on stdout; datasets from elsewhere (no
+    meta/collect.json) are not checked."""
+    from envs.collect import dataset_kitchen
+    recorded = {Path(p): dataset_kitchen(p) for p in dirs}
+    recorded = {p: k for p, k in recorded.items() if k is not None}
+    if not recorded:
+        return []
+    try:
+        from envs import kitchen_mjcf
+        current = kitchen_mjcf.build().fingerprint
+    except (ImportError, OSError) as e:  # no MuJoCo / robosuite assets here: nothing to compare with
+        print(f"[data] kitchen model not checked ({type(e).__name__}: {e})", flush=True)
+        return []
+    stale = [p for p, k in recorded.items() if k != current]
+    if stale:
+        names = ", ".join(f"{p} ({recorded[p] or 'older, not recorded'})" for p in stale)
+        print(f"[data] warning: {len(stale)} of {len(recorded)} datasets were recorded on another kitchen model "
+              f"than the current one ({current}): {names}. Their images show an older kitchen than the one a "
+              "policy is evaluated in; to collect them again, delete them (data.generate_if_missing then "
+              "regenerates them) or run python -m envs.collect", flush=True)
+    return stale
 
 
 def generate_demos(config, tasks: list[str]) -> None:
