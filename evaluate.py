@@ -93,6 +93,7 @@ def main(argv=None) -> int:
     import envs
     from dem_jax.evaluation import EVAL_SEED_OFFSET, PolicyFn, evaluate, load_policy, to_markdown, write_reports
     from dem_jax.evaluation.resume import load_done, params_fingerprint, save_task, task_file
+    from dem_jax.evaluation.runner import kitchen_fingerprint
 
     names = args.tasks
     if args.checkpoint:
@@ -102,6 +103,11 @@ def main(argv=None) -> int:
         except CheckpointError as e:
             sys.exit(f"evaluate.py: --checkpoint {args.checkpoint}: {e}")
         out = Path(args.out or Path(args.checkpoint) / "eval")
+        from dem_jax.evaluation.checkpoint import kitchen_warning, training_data_kitchen
+        train_data = training_data_kitchen(args.checkpoint)
+        warning = kitchen_warning(train_data, kitchen_fingerprint())
+        if warning:
+            print(f"[eval] warning: {warning}")
     elif args.random_init:
         from dem_jax.evaluation.checkpoint import random_init_policy
         try:
@@ -120,7 +126,7 @@ def main(argv=None) -> int:
                 "resolution": args.resolution, "replan": args.replan, "max_steps": args.max_steps,
                 "seed": args.seed, "seed_offset": seed_offset, "videos": args.videos,
                 "time_policy": not args.no_time_policy, "one_program": args.one_program,
-                "program_tasks": names if args.one_program else None}
+                "program_tasks": names if args.one_program else None, "kitchen": kitchen_fingerprint()}
     done = {}
     if not args.overwrite:
         done, skipped = load_done(out, names, settings)
@@ -141,6 +147,9 @@ def main(argv=None) -> int:
                           on_task=lambda task, entry: save_task(out, task, entry, settings), progress=True)
     except ValueError as e:
         sys.exit(f"evaluate.py: {e}")
+    if args.checkpoint:
+        result["training_data"] = train_data   # the training datasets' kitchens (None: not recorded)
+        result["warnings"] = [warning] if warning else []
     paths = write_reports(result, out, envs.CATEGORIES, implemented=envs.TASKS)
     print(to_markdown(result, envs.CATEGORIES, implemented=envs.TASKS))
     print(json.dumps({"totals": result["totals"], "results": {k: str(v) for k, v in paths.items()},

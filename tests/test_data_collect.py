@@ -209,7 +209,7 @@ def test_resume_refuses_another_kitchen_model(tmp_path, capsys):
     from types import SimpleNamespace
 
     from dem_jax.data.errors import DatasetError
-    from dem_jax.training.data import stale_kitchen_datasets
+    from dem_jax.training.data import kitchen_provenance, stale_datasets
     from envs import kitchen_mjcf
 
     env = FakeEnv()
@@ -231,10 +231,14 @@ def test_resume_refuses_another_kitchen_model(tmp_path, capsys):
         collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=6, resolution=16, progress=False)
     assert collect.dataset_kitchen(tmp_path) is None  # not a collected dataset
 
-    assert stale_kitchen_datasets([root, tmp_path]) == [root]
+    current = kitchen_mjcf.build().fingerprint
+    prov = kitchen_provenance([root, tmp_path])
+    assert prov == {"kitchen": current, "datasets": {str(root): ""}} and stale_datasets(prov, current) == [str(root)]
     assert "1 of 1 datasets were recorded on another kitchen model" in capsys.readouterr().out
-    state.write_text(json.dumps({"kitchen": kitchen_mjcf.build().fingerprint}))
-    assert stale_kitchen_datasets([root]) == [] and "warning" not in capsys.readouterr().out
+    state.write_text(json.dumps({"kitchen": current}))
+    prov = kitchen_provenance([root])
+    assert stale_datasets(prov, current) == [] and "warning" not in capsys.readouterr().out
+    assert stale_datasets(prov, "0123456789ab") == [str(root)]
 
 
 def test_kitchen_fingerprint_follows_the_model_not_the_install_path(tmp_path, monkeypatch):
@@ -248,3 +252,25 @@ def test_kitchen_fingerprint_follows_the_model_not_the_install_path(tmp_path, mo
     link.symlink_to(robot.robosuite_assets())
     monkeypatch.setattr(robot, "robosuite_assets", lambda: str(link))
     assert kitchen_mjcf.build.__wrapped__().fingerprint == fp   # the same model from another install path
+
+
+def test_training_on_collected_data_records_its_kitchen(tmp_path):
+    """make_data (data.source lerobot) writes <workdir>/data_kitchen.json: each dataset's recorded kitchen."""
+    from types import SimpleNamespace
+
+    from dem_jax.training.config_loader import load_config
+    from dem_jax.training.data import DATA_KITCHEN, make_data
+    from envs import kitchen_mjcf
+
+    env = FakeEnv()
+    env.kit = SimpleNamespace(fingerprint=kitchen_mjcf.build().fingerprint)
+    collect.collect_task("OpenDrawer", env, fake_act, tmp_path / "data", episodes=3, resolution=16, progress=False)
+    config = load_config("dem.py:test", ["data.source=lerobot", f"data.dataset_dir={tmp_path / 'data'}"])
+    config.data.tasks = ("OpenDrawer",)
+    source = make_data(config, 2, tmp_path / "run")[0]
+    try:
+        prov = json.loads((tmp_path / "run" / DATA_KITCHEN).read_text())
+        assert prov == {"kitchen": env.kit.fingerprint, "datasets": {str(tmp_path / "data" / "OpenDrawer"):
+                                                                      env.kit.fingerprint}}
+    finally:
+        source.close()

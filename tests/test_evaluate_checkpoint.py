@@ -170,3 +170,40 @@ def test_compute_dtype_covers_a_fine_tuned_language_tower():
                                 compute_dtype="bfloat16")
     tokens = frozen.encode(["Open the drawer."])
     assert tokens["tokens"].dtype == jnp.float32 and "language" not in frozen.program_params()
+
+
+def test_training_data_from_another_kitchen_is_flagged(run, tmp_path, monkeypatch, capsys):
+    """evaluate.py --checkpoint compares the kitchens of the run's training datasets (data_kitchen.json, written by
+    the trainer) with the one it evaluates in, warns on stdout and in results.md, and records them."""
+    import json
+
+    import evaluate as cli
+    import dem_jax.evaluation as evaluation
+    from dem_jax.evaluation import runner
+    from dem_jax.evaluation.checkpoint import kitchen_warning, training_data_kitchen
+    from test_evaluate_resume import _entry
+
+    _, _, workdir = run
+    assert training_data_kitchen(workdir) is None and kitchen_warning(None, "0123456789ab") is None
+    current = runner.kitchen_fingerprint()
+    prov = {"kitchen": "aaaaaaaaaaaa", "datasets": {"data/OpenDrawer": "aaaaaaaaaaaa", "data/Old": ""}}
+    assert kitchen_warning({"kitchen": current, "datasets": {"data/OpenDrawer": current}}, current) is None
+    (workdir / "data_kitchen.json").write_text(json.dumps(prov))
+    try:
+        assert training_data_kitchen(workdir / "checkpoints") == prov == training_data_kitchen(workdir)
+
+        def fake_evaluate(policy, tasks, done, on_task, **kw):   # no rollouts: every task "done"
+            return runner.evaluate("zero", tasks=tasks, done={t: _entry(t) for t in tasks}, log=None,
+                                   **{k: kw[k] for k in ("episodes", "num_envs", "resolution")})
+        monkeypatch.setattr(evaluation, "evaluate", fake_evaluate)
+        out = tmp_path / "eval"
+        assert cli.main(["--checkpoint", str(workdir), "--tasks", "OpenDrawer", "--episodes", "2", "--num-envs", "2",
+                         "--resolution", "16", "--videos", "0", "--out", str(out)]) == 0
+        text = capsys.readouterr().out
+        assert f"[eval] warning: the policy was trained on 2 dataset(s) recorded on another kitchen model than this " \
+               f"evaluation's ({current}): data/OpenDrawer (aaaaaaaaaaaa), data/Old (older, not recorded)" in text
+        result = json.loads((out / "results.json").read_text())
+        assert result["training_data"] == prov and len(result["warnings"]) == 1
+        assert "**Warning:** the policy was trained on 2 dataset(s)" in (out / "results.md").read_text()
+    finally:
+        (workdir / "data_kitchen.json").unlink()

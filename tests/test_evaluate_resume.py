@@ -76,6 +76,19 @@ def test_cli_passes_saved_tasks_and_saves_new_ones(tmp_path, monkeypatch, capsys
     capsys.readouterr()
     assert cli.main(_args(tmp_path, "--one-program")) == 0 and calls[-1] == []
     assert "--one-program: ['TurnOnSinkFaucet'] run again with the other tasks" in capsys.readouterr().out
+    # results from another kitchen model are not reused, and the report names the kitchen it ran on
+    assert cli.main(_args(tmp_path)) == 0 and calls[-1] == []   # the files hold the one-program results
+    assert cli.main(_args(tmp_path)) == 0 and calls[-1] == TASKS
+    assert json.loads(task_file(tmp_path, TASKS[0]).read_text())["settings"]["kitchen"] == runner.kitchen_fingerprint()
+    monkeypatch.setattr(runner, "kitchen_fingerprint", lambda: "0123456789ab")
+    capsys.readouterr()
+    assert cli.main(_args(tmp_path)) == 0 and calls[-1] == []
+    assert "OpenDrawer: not reusing" in capsys.readouterr().out
+    saved = json.loads(task_file(tmp_path, TASKS[0]).read_text())["settings"]
+    assert saved["kitchen"] == "0123456789ab"
+    assert load_done(tmp_path, TASKS, {**saved, "kitchen": "ba9876543210"})[1][TASKS[0]] == "other settings (kitchen)"
+    assert json.loads((tmp_path / "results.json").read_text())["config"]["kitchen"] == "0123456789ab"
+    assert "kitchen=0123456789ab" in (tmp_path / "results.md").read_text()
 
 
 @pytest.mark.slow

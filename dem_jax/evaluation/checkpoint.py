@@ -176,3 +176,27 @@ def random_init_policy(config_spec: str, overrides=(), seed: int = 0, name: str 
     pol = policy_from_config(config_to_json_dict(config), model.norm_stats, model.params,
                              name=name or f"{config_spec} (random init)", compute_dtype=compute_dtype)
     return pol, model
+
+
+def training_data_kitchen(path: str | Path) -> dict | None:
+    """The kitchen provenance the trainer wrote next to a checkpoint (``<workdir>/data_kitchen.json``, see
+    ``dem_jax.training.data.kitchen_provenance``; ``path`` is the workdir or its ``checkpoints``), or None."""
+    import json
+    p = Path(path)
+    for d in (p, p.parent) if p.name == "checkpoints" else (p,):
+        f = d / "data_kitchen.json"
+        if f.is_file():
+            return json.loads(f.read_text())
+    return None
+
+
+def kitchen_warning(prov: dict | None, kitchen: str) -> str | None:
+    """A warning when a checkpoint's training datasets were recorded on another kitchen model than ``kitchen``
+    (the one the evaluation runs), else None."""
+    from dem_jax.training.data import stale_datasets
+    stale = stale_datasets(prov or {}, kitchen)
+    if not stale:
+        return None
+    names = ", ".join(f"{p} ({prov['datasets'][p] or 'older, not recorded'})" for p in stale)
+    return (f"the policy was trained on {len(stale)} dataset(s) recorded on another kitchen model than this "
+            f"evaluation's ({kitchen}): {names}; its success here is measured on scenes it was not trained on")

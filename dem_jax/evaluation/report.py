@@ -98,10 +98,12 @@ def tasks_markdown(result: dict) -> str:
 def to_markdown(result: dict, categories: Mapping[str, Sequence[str]], image: str | None = None,
                 implemented: Collection[str] | None = None) -> str:
     """Full markdown report of one evaluation: Table I row, the tasks it covers (:func:`coverage_line`),
-    per-task table (after the picture ``image``, a path relative to the report, if given), run settings."""
+    per-task table (after the picture ``image``, a path relative to the report, if given), run settings and
+    ``result["warnings"]`` (e.g. training data from another kitchen model)."""
     cfg = result.get("config", {})
     settings = ", ".join(f"{k}={v}" for k, v in cfg.items())
     picture = f"![success per task]({image})\n\n" if image else ""
+    settings += "".join(f"\n\n**Warning:** {w}" for w in result.get("warnings", []))
     return (f"# Closed-loop evaluation: {result['policy']}\n\n{settings}\n\n## Table I (success %)\n\n"
             f"{table_markdown([result], categories)}\n\n{coverage_line(result, categories, implemented)}\n\n"
             f"## Per task\n\n{picture}{tasks_markdown(result)}\n")

@@ -80,6 +80,13 @@ def eval_instructions(task: str, templated: Sequence[str], seed: int, batch: int
             for i, text in enumerate(templated)]
 
 
+def kitchen_fingerprint() -> str:
+    """The kitchen model the envs run (``envs.kitchen_mjcf.Kitchen.fingerprint``): results from another one are not
+    comparable (the scene differs), so the report records it and ``evaluate.py`` reuses no result across it."""
+    from envs import kitchen_mjcf
+    return kitchen_mjcf.build().fingerprint
+
+
 def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episodes: int = 100,
              num_envs: int = 256, resolution: int = 256, replan: int | None = None,
              max_steps: int | None = None, seed: int = 0, seed_offset: int = EVAL_SEED_OFFSET,
@@ -217,7 +224,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
               "elapsed_s": time.perf_counter() - t_all}
     config = {"episodes": episodes, "num_envs": n, "resolution": resolution,
               "replan": next(iter(per_task.values()))["replan"], "max_steps": max_steps, "seed": seed,
-              "seed_offset": seed_offset, "one_program": bool(one_program)}
+              "seed_offset": seed_offset, "one_program": bool(one_program), "kitchen": kitchen_fingerprint()}
     return {"policy": label, "config": config, "tasks": per_task, **summary, "totals": totals,
             "videos": videos}
 

@@ -10,15 +10,19 @@ std); ``instructions[i]`` the text of ``task_index`` i (every language token is 
 * ``"lerobot"``   - the kitchen demonstrations under ``data.dataset_dir`` (the dem_jax.data loader). With
   ``data.generate_if_missing`` and no dataset yet, the scripted experts first collect them (envs/collect.py).
   Datasets that envs.collect recorded on another kitchen model than the current one get a warning
-  (``stale_kitchen_datasets``): their images show an older scene than the evaluation env renders.
+  (``kitchen_provenance``; their images show an older scene than the evaluation env renders), and the workdir gets
+  ``data_kitchen.json`` with every dataset's kitchen, which ``evaluate.py --checkpoint`` compares with its own.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import jax
 
 from dem_jax.training.synthetic_data import SyntheticSource
+
+DATA_KITCHEN = "data_kitchen.json"   # in the workdir: the training datasets' kitchen fingerprints
 
 
 def make_data(config, per_process_batch: int, workdir=None):
@@ -28,7 +32,7 @@ def make_data(config, per_process_batch: int, workdir=None):
                               d.state_dim, d.action_dim, seed=config.seed, process_index=jax.process_index())
         return src, src.stats(), list(src.instructions), list(src.instructions)
     if d.source == "lerobot":
-        return _lerobot(config, per_process_batch)
+        return _lerobot(config, per_process_batch, workdir)
     raise ValueError(f"unknown data.source {d.source!r}; expected 'synthetic' or 'lerobot'")
 
 
@@ -42,7 +46,7 @@ def dataset_dirs(config) -> list[Path]:
     return find_datasets(root)
 
 
-def _lerobot(config, per_process_batch: int):
+def _lerobot(config, per_process_batch: int, workdir=None):
     d = config.data
     root = Path(d.dataset_dir)
     missing = ([t for t in d.tasks if not (root / t / "meta" / "info.json").is_file()] if d.tasks
@@ -53,7 +57,11 @@ def _lerobot(config, per_process_batch: int):
                                     "(python -m envs.collect) or set --config.data.generate_if_missing=True "
                                     "with data.tasks")
         generate_demos(config, missing)
-    stale_kitchen_datasets(dataset_dirs(config))
+    prov = kitchen_provenance(dataset_dirs(config))
+    if workdir is not None and jax.process_index() == 0:   # evaluate.py --checkpoint compares it with its kitchen
+        from dem_jax.data.lerobot import atomic_write_text
+        Path(workdir).mkdir(parents=True, exist_ok=True)
+        atomic_write_text(Path(workdir) / DATA_KITCHEN, json.dumps(prov, indent=1) + "\n")
     from dem_jax.data.loader import DataLoader
     # Multi-host: each process draws its own permutation (seed offset by the process index).
     source = DataLoader([str(p) for p in dataset_dirs(config)], batch_size=per_process_batch, horizon=d.chunk,
@@ -65,21 +73,23 @@ def _lerobot(config, per_process_batch: int):
     return source, source.stats(), instructions, instructions
 
 
-def stale_kitchen_datasets(dirs) -> list[Path]:
-    """The datasets among ``dirs`` that envs.collect recorded on another kitchen model than the current one
-    (``envs.kitchen_mjcf.Kitchen.fingerprint``), with a warning on stdout; datasets from elsewhere (no
-    meta/collect.json) are not checked."""
+def kitchen_provenance(dirs) -> dict:
+    """``{"kitchen": the current kitchen's fingerprint or None, "datasets": {dir: fingerprint}}`` for the datasets
+    among ``dirs`` that envs.collect recorded ("" for one from before fingerprints; datasets from elsewhere, without
+    meta/collect.json, are left out), with a warning on stdout for each one recorded on another kitchen
+    (``envs.kitchen_mjcf.Kitchen.fingerprint``): its images show an older scene than the evaluation env renders."""
     from envs.collect import dataset_kitchen
-    recorded = {Path(p): dataset_kitchen(p) for p in dirs}
+    recorded = {str(p): dataset_kitchen(p) for p in dirs}
     recorded = {p: k for p, k in recorded.items() if k is not None}
+    prov = {"kitchen": None, "datasets": recorded}
     if not recorded:
-        return []
+        return prov
     try:
         from envs import kitchen_mjcf
-        current = kitchen_mjcf.build().fingerprint
+        prov["kitchen"] = current = kitchen_mjcf.build().fingerprint
     except (ImportError, OSError) as e:  # no MuJoCo / robosuite assets here: nothing to compare with
         print(f"[data] kitchen model not checked ({type(e).__name__}: {e})", flush=True)
-        return []
+        return prov
     stale = [p for p, k in recorded.items() if k != current]
     if stale:
         names = ", ".join(f"{p} ({recorded[p] or 'older, not recorded'})" for p in stale)
@@ -87,7 +97,12 @@ def stale_kitchen_datasets(dirs) -> list[Path]:
               f"than the current one ({current}): {names}. Their images show an older kitchen than the one a "
               "policy is evaluated in; to collect them again, delete them (data.generate_if_missing then "
               "regenerates them) or run python -m envs.collect", flush=True)
-    return stale
+    return prov
+
+
+def stale_datasets(prov: dict, kitchen: str) -> list[str]:
+    """The datasets of a :func:`kitchen_provenance` record that were recorded on another kitchen than ``kitchen``."""
+    return [p for p, k in prov.get("datasets", {}).items() if k != kitchen]
 
 
 def generate_demos(config, tasks: list[str]) -> None:
