@@ -205,5 +205,8 @@ def test_training_data_from_another_kitchen_is_flagged(run, tmp_path, monkeypatc
         result = json.loads((out / "results.json").read_text())
         assert result["training_data"] == prov and len(result["warnings"]) == 1
         assert "**Warning:** the policy was trained on 2 dataset(s)" in (out / "results.md").read_text()
+        (workdir / "data_kitchen.json").write_text("{not json")
+        capsys.readouterr()
+        assert training_data_kitchen(workdir) is None and "is unreadable (JSONDecodeError" in capsys.readouterr().err
     finally:
         (workdir / "data_kitchen.json").unlink()

@@ -180,13 +180,24 @@ def random_init_policy(config_spec: str, overrides=(), seed: int = 0, name: str 
 
 def training_data_kitchen(path: str | Path) -> dict | None:
     """The kitchen provenance the trainer wrote next to a checkpoint (``<workdir>/data_kitchen.json``, see
-    ``dem_jax.training.data.kitchen_provenance``; ``path`` is the workdir or its ``checkpoints``), or None."""
+    ``dem_jax.training.data.kitchen_provenance``; ``path`` is the workdir or its ``checkpoints``), or None (none
+    written, or unreadable: a note on stderr; the evaluation goes on)."""
     import json
+    import sys
     p = Path(path)
     for d in (p, p.parent) if p.name == "checkpoints" else (p,):
         f = d / "data_kitchen.json"
         if f.is_file():
-            return json.loads(f.read_text())
+            try:
+                prov = json.loads(f.read_text())
+                if isinstance(prov, dict) and isinstance(prov.get("datasets"), dict):
+                    return prov
+                why = "not a {'kitchen', 'datasets'} record"
+            except (OSError, ValueError) as e:
+                why = f"{type(e).__name__}: {e}"
+            print(f"[eval] note: {f} is unreadable ({why}); the training data's kitchen is not checked",
+                  file=sys.stderr)
+            return None
     return None
 
 
