@@ -58,7 +58,8 @@ FRIDGE = ((0.32, 1.0), (-2.18, -1.52), 1.80)   # fridge cabinet x, y ranges and 
 FRIDGE_DOOR = (0.04, 0.04, 1.76)   # door thickness, bottom and top above the floor (m)
 FRIDGE_RANGE = 1.6        # door travel (rad); RoboCasa normalises by pi/2
 FRIDGE_BAR = (0.035, 0.0175, 0.95, 1.40)   # handle bar: its outer face's distance in front of the door's outer
-                                           # face, half width, bottom, top (m); centred 0.0475 m in from the free edge
+                                           # face, half width, bottom, top (m)
+FRIDGE_BAR_IN = 0.0475    # the bar's centre line, in from the door's free edge (m)
 
 # Palette slots: geoms sharing a slot share a random colour per episode.
 PALETTE = ("floor", "wall", "counter", "cabinet", "handle", "steel", "dark", "appliance",
@@ -254,7 +255,8 @@ def _fridge(b: _Builder) -> str:
          'frictionloss="0.5"/>'
          f'<inertial pos="{-t / 2} {-w / 2} {(zb + zt) / 2}" mass="3" diaginertia="0.8 0.8 0.1"/>'
          + b.box((-t, -w, zb), (0, 0, zt), "appliance")
-         + b.box((-t - bar, -w + 0.0475 - hw, zb0), (-t - 0.02, -w + 0.0475 + hw, zb1), "handle", collision.HANDLE)
+         + b.box((-t - bar, -w + FRIDGE_BAR_IN - hw, zb0), (-t - 0.02, -w + FRIDGE_BAR_IN + hw, zb1), "handle",
+                 collision.HANDLE)
          + b.box((-t - 0.02, -w + 0.04, zb0), (-t, -w + 0.055, zb0 + 0.015), "handle")
          + b.box((-t - 0.02, -w + 0.04, zb1 - 0.015), (-t, -w + 0.055, zb1), "handle")
          + b.box((-t - 0.001, -w, 1.05), (-t, 0, 1.06), "dark")             # freezer line

@@ -21,7 +21,7 @@ from envs import ik
 from envs import kitchen_mjcf as km
 from envs.tasks import base
 
-RADIUS = km.FRIDGE[1][1] - km.FRIDGE[1][0] - 0.01 - 0.0475   # the bar's distance from the hinge (m)
+RADIUS = km.FRIDGE[1][1] - km.FRIDGE[1][0] - 0.01 - km.FRIDGE_BAR_IN   # the bar's distance from the hinge (m)
 PUSH_Z = 1.15       # fingertip height while pushing (m), within the bar (0.95-1.40)
 SIDE = 0.016        # finger half thickness + 1 cm: stand-off of the ee from the face when touching (m)
 GAIN = (0.30, 0.45)  # expert ee gain range
