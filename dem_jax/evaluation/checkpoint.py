@@ -204,10 +204,9 @@ def training_data_kitchen(path: str | Path) -> dict | None:
 def kitchen_warning(prov: dict | None, kitchen: str) -> str | None:
     """A warning when a checkpoint's training datasets were recorded on another kitchen model than ``kitchen``
     (the one the evaluation runs), else None."""
-    from dem_jax.training.data import stale_datasets
+    from dem_jax.training.data import named_datasets, stale_datasets
     stale = stale_datasets(prov or {}, kitchen)
     if not stale:
         return None
-    names = ", ".join(f"{p} ({prov['datasets'][p] or 'older, not recorded'})" for p in stale)
     return (f"the policy was trained on {len(stale)} dataset(s) recorded on another kitchen model than this "
-            f"evaluation's ({kitchen}): {names}; its success here is measured on scenes it was not trained on")
+            f"evaluation's ({kitchen}): {named_datasets(prov, stale)}; its success here is measured on scenes it was not trained on")

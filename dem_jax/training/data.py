@@ -90,9 +90,9 @@ def kitchen_provenance(dirs) -> dict:
     except (ImportError, OSError) as e:  # no MuJoCo / robosuite assets here: nothing to compare with
         print(f"[data] kitchen model not checked ({type(e).__name__}: {e})", flush=True)
         return prov
-    stale = [p for p, k in recorded.items() if k != current]
+    stale = stale_datasets(prov, current)
     if stale:
-        names = ", ".join(f"{p} ({recorded[p] or 'older, not recorded'})" for p in stale)
+        names = named_datasets(prov, stale)
         print(f"[data] warning: {len(stale)} of {len(recorded)} datasets were recorded on another kitchen model "
               f"than the current one ({current}): {names}. Their images show an older kitchen than the one a "
               "policy is evaluated in; to collect them again, delete them (data.generate_if_missing then "
@@ -103,6 +103,11 @@ def kitchen_provenance(dirs) -> dict:
 def stale_datasets(prov: dict, kitchen: str) -> list[str]:
     """The datasets of a :func:`kitchen_provenance` record that were recorded on another kitchen than ``kitchen``."""
     return [p for p, k in prov.get("datasets", {}).items() if k != kitchen]
+
+
+def named_datasets(prov: dict, paths) -> str:
+    """"<dir> (<its kitchen>), ..." for ``paths`` of a :func:`kitchen_provenance` record (for warnings)."""
+    return ", ".join(f"{p} ({prov['datasets'][p] or 'older, not recorded'})" for p in paths)
 
 
 def generate_demos(config, tasks: list[str]) -> None:
