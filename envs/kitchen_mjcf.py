@@ -12,8 +12,9 @@ button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `pre
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
 `obj` (box, pick-place), `mug`. Beyond the slots, the counter goes on (drawn only: no object goes there) to
 `SIDE_Y`, where small appliances stand: `kettle` (switch lever `kettle_switch`, hinge about y; its xy per episode).
-At the other end stands the `fridge` (door `fridge_door`, hinge about z on its counter side; only its handle bar
-`FRIDGE_BAR` collides). Later tasks (dishwasher, toaster oven, blender, stand mixer) get places
+Under the side counter stands the `dishwasher` (door drawn open flat; top rack `dw_rack` on a slide toward the
+robot, only its handle bar collides). At the other end stands the `fridge` (door `fridge_door`, hinge about z on its
+counter side; only its handle bar `FRIDGE_BAR` collides). Later tasks (toaster oven, blender, stand mixer) get places
 beyond `SLOTS_Y` too, without changing these bodies.
 """
 from __future__ import annotations
@@ -53,6 +54,10 @@ SWITCH = (-0.07, 0.21, 0.25)   # kettle switch hinge (x, z in the kettle frame; 
 SWITCH_LEVER = 0.06       # switch lever length toward the robot (m)
 SWITCH_THICK = 0.012      # switch lever thickness (m): its top face is this above the hinge
 SWITCH_RANGE = 0.35       # switch travel (rad); "on" at >= 0.95 of it
+DW_Y = 1.8                # dishwasher centre (y, m), under the side counter; it is SIDE_Y's width (0.6 m)
+DW_RACK_RANGE = 0.30      # top rack travel toward the robot (m); RoboCasa's "out" >= 0.95 of it, "in" <= 0.05
+DW_HANDLE = (0.433, 0.0, 0.65)   # rack handle bar centre in the rack body frame at travel 0 (m); the bar is 16 mm
+                                 # deep and wide, 10 cm tall
 FRIDGE = ((0.32, 1.0), (-2.18, -1.52), 1.80)   # fridge cabinet x, y ranges and height (m); its door hinges at
                                                # (x0, y1) and swings its free edge (-y) toward the robot (-x)
 FRIDGE_DOOR = (0.04, 0.04, 1.76)   # door thickness, bottom and top above the floor (m)
@@ -96,12 +101,14 @@ def _look_at(pos, target) -> str:
     return " ".join(f"{v:.4f}" for v in (*x, *y))
 
 
-def _counter_run(b: _Builder, y0: float, y1: float, top=collision.VISUAL) -> list:
-    """A run of counter from y0 to y1 (m): top (collision class `top`), cabinet front, toe kick, backsplash."""
-    return [b.box((COUNTER_X, y0, COUNTER_Z - 0.04), (WALL_X, y1, COUNTER_Z), "counter", top),
-            b.box((COUNTER_X + 0.05, y0, 0.1), (WALL_X, y1, COUNTER_Z - 0.04), "cabinet"),
-            b.box((COUNTER_X + 0.09, y0, 0), (WALL_X, y1, 0.1), "dark"),
-            b.box((WALL_X - 0.01, y0, COUNTER_Z), (WALL_X, y1, COUNTER_Z + 0.5), "accent")]
+def _counter_run(b: _Builder, y0: float, y1: float, top=collision.VISUAL, front=True) -> list:
+    """A run of counter from y0 to y1 (m): top (collision class `top`), cabinet front and toe kick (unless `front`
+    is False: an appliance stands under it), backsplash."""
+    g = [b.box((COUNTER_X, y0, COUNTER_Z - 0.04), (WALL_X, y1, COUNTER_Z), "counter", top)]
+    if front:
+        g += [b.box((COUNTER_X + 0.05, y0, 0.1), (WALL_X, y1, COUNTER_Z - 0.04), "cabinet"),
+              b.box((COUNTER_X + 0.09, y0, 0), (WALL_X, y1, 0.1), "dark")]
+    return g + [b.box((WALL_X - 0.01, y0, COUNTER_Z), (WALL_X, y1, COUNTER_Z + 0.5), "accent")]
 
 
 def _room(b: _Builder) -> str:
@@ -223,7 +230,7 @@ def _drawer(b: _Builder) -> str:
 def _side(b: _Builder) -> str:
     """The side counter (drawn only) and the kettle on it."""
     (y0, y1), (sx, sz, tilt) = SIDE_Y, SWITCH
-    g = [*_counter_run(b, y0, y1),
+    g = [*_counter_run(b, y0, y1, front=False),
          f'<body name="kettle" pos="{np.mean(KETTLE_XY[0])} {np.mean(KETTLE_XY[1])} {COUNTER_Z}">',
          b.geom("cylinder", (0.085, 0.01), (0, 0, 0.01), "dark", collision.VISUAL),
          b.geom("cylinder", (0.07, 0.095), (0, 0, 0.115), "steel", collision.VISUAL),
@@ -237,6 +244,38 @@ def _side(b: _Builder) -> str:
          'damping="0.01" armature="0.0005"/>'
          f'<inertial pos="{-SWITCH_LEVER / 2} 0 0.006" mass="0.02" diaginertia="1e-6 1e-6 1e-6"/>'
          + b.box((-SWITCH_LEVER, -0.012, 0), (0, 0.012, SWITCH_THICK), "accent", collision.HANDLE)
+         + "</body></body>"]
+    return "\n".join(g)
+
+
+def _dishwasher(b: _Builder) -> str:
+    """A dishwasher under the side counter, its door drawn open flat toward the robot. The top rack slides out by
+    -x (`DW_RACK_RANGE`); only its front handle bar collides with the fingers (SlideDishwasherRack)."""
+    hx, hy, hz = DW_HANDLE
+    x0, x1, w, zr = 0.475, 0.93, 0.26, 0.60   # rack front / back face (x), half width (y), floor top (z) (m)
+    g = [f'<body name="dishwasher" pos="0 {DW_Y} 0">',
+         b.box((COUNTER_X + 0.09, -0.30, 0), (WALL_X, 0.30, 0.10), "dark"),                 # toe kick
+         b.box((COUNTER_X + 0.05, -0.30, 0.10), (0.97, 0.30, 0.12), "steel"),              # tub floor
+         b.box((0.95, -0.30, 0.12), (0.97, 0.30, 0.86), "steel"),                          # tub back
+         b.box((COUNTER_X + 0.05, -0.30, 0.12), (0.97, -0.28, 0.86), "steel"),             # tub sides
+         b.box((COUNTER_X + 0.05, 0.28, 0.12), (0.97, 0.30, 0.86), "steel"),
+         b.box((COUNTER_X + 0.05, -0.30, 0.74), (COUNTER_X + 0.07, 0.30, 0.86), "appliance"),  # control panel
+         b.box((-0.10, -0.29, 0.08), (COUNTER_X + 0.05, 0.29, 0.11), "appliance"),          # door, open flat
+         b.box((-0.08, -0.27, 0.11), (COUNTER_X + 0.03, 0.27, 0.115), "steel"),            # its inner liner
+         b.box((0.50, -0.26, 0.25), (0.93, 0.26, 0.26), "steel"),                          # bottom rack
+         f'<body name="dw_rack" pos="0 0 0">'
+         f'<joint name="dw_rack" type="slide" axis="-1 0 0" range="0 {DW_RACK_RANGE}" damping="5" frictionloss="1"/>'
+         f'<inertial pos="{(x0 + x1) / 2} 0 {zr + 0.04}" mass="1" diaginertia="0.02 0.02 0.02"/>'
+         + b.box((x0, -w, zr - 0.005), (x1, w, zr), "steel")                               # rack floor and rails
+         + b.box((x0, -w, zr), (x1, -w + 0.01, zr + 0.08), "steel")
+         + b.box((x0, w - 0.01, zr), (x1, w, zr + 0.08), "steel")
+         + b.box((x0, -w, zr), (x0 + 0.01, w, zr + 0.08), "steel")
+         + b.box((x1 - 0.01, -w, zr), (x1, w, zr + 0.08), "steel")
+         + b.geom("cylinder", (0.04, 0.05), (0.62, -0.12, zr + 0.05), "mug", collision.VISUAL)   # two cups
+         + b.geom("cylinder", (0.04, 0.05), (0.75, 0.10, zr + 0.05), "accent", collision.VISUAL)
+         + b.box((hx - 0.008, hy - 0.008, hz - 0.05), (hx + 0.008, hy + 0.008, hz + 0.05), "handle", collision.HANDLE)
+         + b.box((hx + 0.008, hy - 0.008, hz - 0.05), (x0, hy + 0.008, hz - 0.035), "handle")
+         + b.box((hx + 0.008, hy - 0.008, hz + 0.035), (x0, hy + 0.008, hz + 0.05), "handle")
          + "</body></body>"]
     return "\n".join(g)
 
@@ -302,7 +341,7 @@ def build(timestep: float = 0.01) -> Kitchen:
     root = robot.robosuite_assets()
     assets = "".join(f'<mesh name="{n}" file="{os.path.join(root, p)}"/>' for n, p in meshes)
     fixtures = "\n".join([_room(b), _stove(b), _sink(b), _microwave(b), _coffee(b), _prep(b),
-                          _cabinet(b), _drawer(b), _side(b), _fridge(b), _objects(b)])
+                          _cabinet(b), _drawer(b), _side(b), _dishwasher(b), _fridge(b), _objects(b)])
     xml = f"""<mujoco model="dem_kitchen">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{timestep}" integrator="implicitfast" iterations="6" ls_iterations="8">

@@ -14,6 +14,7 @@ from envs.tasks.open_drawer import OpenDrawer
 from envs.tasks.pick_place_counter_to_cabinet import PickPlaceCounterToCabinet
 from envs.tasks.pick_place_counter_to_stove import PickPlaceCounterToStove
 from envs.tasks.pick_place_drawer_to_counter import PickPlaceDrawerToCounter
+from envs.tasks.slide_dishwasher_rack import SlideDishwasherRack
 from envs.tasks.turn_off_stove import TurnOffStove
 from envs.tasks.turn_on_electric_kettle import TurnOnElectricKettle
 from envs.tasks.turn_on_microwave import TurnOnMicrowave
@@ -40,6 +41,7 @@ TASKS.update({cls.name: cls for cls in (PickPlaceCounterToCabinet, CoffeeSetupMu
 TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
 TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCounterToStove)})
 TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle, CloseFridge)})
+TASKS.update({cls.name: cls for cls in (SlideDishwasherRack,)})
 
 
 def _task(name):

@@ -31,7 +31,7 @@ def test_registry_and_categories():
         assert name in envs.CATEGORIES[cls.category]
         assert envs.default_config(name)["horizon"] == cls.horizon
     with pytest.raises(ValueError, match="not implemented"):
-        envs.make("SlideDishwasherRack")
+        envs.make("CloseBlenderLid")
     with pytest.raises(ValueError, match="unknown"):
         envs.make("Nope")
     with pytest.raises(ValueError, match="overrides"):
@@ -277,6 +277,38 @@ def test_close_fridge_init_bar_and_predicate(env, state0):
     assert not bool(task.success(env.ctx, d, info))
     for angle, want in ((0.007, True), (0.0, True), (0.012, False)):
         assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(angle)), info)) is want, angle
+
+
+def test_slide_dishwasher_rack_init_directions_and_predicate(env, state0):
+    """The rack starts at the end opposite the drawn direction (both drawn over 32 seeds), the instruction names
+    the direction, the handle bar is the rack's only collider and lies below the gripper, and success is
+    travel >= 0.95 for "out", <= 0.05 for "in"."""
+    from envs import collision, ik
+    from envs import kitchen_mjcf as km
+    from envs.tasks import slide_dishwasher_rack as sdr
+    w = _world_of(env, state0, "SlideDishwasherRack")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["dw_rack"]
+    qpos0 = jp.asarray(env.mjm.qpos0)
+    inits = [task.init(env.ctx, jax.random.PRNGKey(i), info["layout"], qpos0) for i in range(32)]
+    push = np.array([int(i[2]) for i in inits])
+    travel = np.array([float(q[adr]) for q, _, _ in inits]) / km.DW_RACK_RANGE
+    assert 5 <= push.sum() <= 27, push  # both directions are drawn
+    assert (travel[push == 1] >= 0.95).all() and (travel[push == 0] <= 0.05).all(), (push, travel)
+    assert all(float(g[2]) == p for (_, g, _), p in zip(inits, push))
+    assert [task.instruction(i) for i in (0, 1)] == ["Slide the dishwasher rack out.", "Slide the dishwasher rack in."]
+    rack = env.ids.body["dw_rack"]
+    hits = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == rack and env.mjm.geom_contype[g]]
+    assert len(hits) == 1 and env.mjm.geom_contype[hits[0]] == int(collision.HANDLE.split('"')[1]), hits
+    np.testing.assert_allclose(np.asarray(d.geom_xpos[hits[0]]), np.asarray(sdr.handle_pos(env.ctx, d)), atol=1e-5)
+    ee = np.asarray(ik.ee_pose(d, env.ids)[0])
+    assert ee[2] > float(sdr.handle_pos(env.ctx, d)[2]) + 0.3 and abs(ee[1] - km.DW_Y) < 0.2, ee  # above the bar
+    assert not bool(task.success(env.ctx, d, info))
+    for push_in, t, want in ((0, 0.96, True), (0, 0.94, False), (1, 0.04, True), (1, 0.06, False), (1, 0.96, False)):
+        i = dict(info, goal=info["goal"].at[2].set(push_in))
+        q = d.qpos.at[adr].set(t * km.DW_RACK_RANGE)
+        assert bool(task.success(env.ctx, d.replace(qpos=q), i)) is want, (push_in, t)
 
 
 def test_default_impl_and_env_var(monkeypatch):
