@@ -69,7 +69,8 @@ def main(argv=None):
     r = bench(a.task, a.worlds, a.resolution, a.steps, impl=a.impl, physics_only=a.physics_only)
     w = r["worlds"]
     dev = jax.devices()[0]
-    print(f"{a.task}: {w} worlds, {a.resolution}^2, impl={r['impl']}, {dev.platform}:{getattr(dev, 'device_kind', '')}, "
+    kind = getattr(dev, "device_kind", "")
+    print(f"{a.task}: {w} worlds, {a.resolution}^2, impl={r['impl']}, {dev.platform}:{kind}, "
           f"first step {r['first_step_s']:.1f} s")
     if r["render_steps_per_s"] is not None:
         print(f"  control steps/s, 2 cameras every 8 steps: {r['render_steps_per_s']:.2f} "

@@ -47,6 +47,25 @@ def test_task_entry_and_summary():
         report.category_of("Juggle", envs.CATEGORIES)
 
 
+def test_success_per_instruction_slot():
+    """by_slot counts each slot value's episodes and successes (first-seen order); the report shows one row per
+    value, and no section when no task has a slot."""
+    e = report.task_entry("SlideDishwasherRack", "drawers", [1, 0, 1, 1, 0], [9] * 5, ["out", "in", "out", "in", "in"])
+    assert list(e["by_slot"]) == ["out", "in"]
+    assert {v: (r["successes"], r["episodes"]) for v, r in e["by_slot"].items()} == {"out": (2, 2), "in": (1, 3)}
+    assert e["by_slot"]["in"]["stderr"] == pytest.approx(math.sqrt(2 / 9 / 3))
+    assert "by_slot" not in report.task_entry("NavigateKitchen", "navigation", [1, 0], [9, 9], [None, None])
+    with pytest.raises(ValueError, match="2 slot values for 3 episodes"):
+        report.task_entry("OpenDrawer", "drawers", [1, 0, 1], [9] * 3, ["sink", "stove"])
+    r = _result()
+    assert report.slots_markdown(r) == "" and "Per instruction slot" not in report.to_markdown(r, envs.CATEGORIES)
+    r["tasks"]["SlideDishwasherRack"] = e
+    md = report.to_markdown(r, envs.CATEGORIES)
+    rows = md.split("## Per instruction slot\n\n")[1].strip().splitlines()
+    assert rows[2:] == ["| SlideDishwasherRack | out | 100.0 ± 0.0 (2/2) |",
+                        "| SlideDishwasherRack | in | 33.3 ± 27.2 (1/3) |"]
+
+
 def test_pooled_category():
     t = {"A": report.task_entry("A", "x", [1, 1], [1, 1]), "B": report.task_entry("B", "x", [0, 0, 0, 1], [1] * 4)}
     s = report.summarize(t, {"x": ("A", "B"), "y": ("C",)})

@@ -20,7 +20,8 @@ def _args(out, *extra):
 
 
 def _entry(task, length=2.0):
-    return runner._task_entry(task, [False, True], [2, 2], [7, 8], ["a", "b"], [], 1.0, 0.5, 8, 2, 1, 8) | {
+    return runner._task_entry(task, [False, True], [2, 2], [7, 8], ["a", "b"], [None, None], [], 1.0, 0.5, 8, 2,
+                              1, 8) | {
         "videos": [], "mean_length": length}
 
 

@@ -12,6 +12,7 @@ from dem_jax.evaluation import EVAL_SEED_OFFSET, EvalCache, Evaluator, PolicyFn,
 from dem_jax.evaluation.runner import eval_instructions
 
 TASK = "OpenDrawer"
+FIXTURES = ("sink", "stove", "microwave")
 
 
 class CounterEnv:
@@ -46,8 +47,8 @@ class CounterEnv:
                      done=succ | (step >= self.horizon), metrics={"success": succ},
                      info=dict(s.info, step=step))
 
-    def instruction(self, s):
-        return ["Open the drawer under the sink."] * self.num_worlds
+    def instruction(self, s):  # world w: the drawer under FIXTURES[w % 3]
+        return [f"Open the drawer under the {FIXTURES[w % 3]}." for w in range(self.num_worlds)]
 
 
 def chunk_policy(n, chunk=4):
@@ -127,10 +128,13 @@ def test_evaluate_batches_counts_and_heldout_instructions(tmp_path):
     assert res["categories"]["drawers"]["successes"] == 3 and set(res["categories"]) == {"drawers"}
     assert len(res["videos"]) == 2 and all((tmp_path / f"{TASK}_ep00{i}.mp4").stat().st_size > 0
                                            for i in range(2))
+    # Worlds 0, 1, 2 of each batch: sink, stove, microwave; success [T, F, T] + [T, F].
+    assert e["episode_slot"] == ["sink", "stove", "microwave", "sink", "stove"]
+    assert {v: (r["successes"], r["episodes"]) for v, r in e["by_slot"].items()} == {
+        "sink": (2, 2), "stove": (0, 2), "microwave": (1, 1)}
     tp = load_paraphrases()[TASK]
-    train = {tp.fill(p, None if tp.slot is None else "sink") for p in tp.train}
-    heldout = {tp.fill(p, None if tp.slot is None else "sink") for p in tp.eval}
-    assert all(t in heldout and t not in train for t in e["instructions"])
+    for text, slot in zip(e["instructions"], e["episode_slot"]):
+        assert text in {tp.fill(p, slot) for p in tp.eval} and text not in {tp.fill(p, slot) for p in tp.train}
 
 
 def test_eval_instructions_deterministic_and_varied():

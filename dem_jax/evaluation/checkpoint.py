@@ -209,4 +209,5 @@ def kitchen_warning(prov: dict | None, kitchen: str) -> str | None:
     if not stale:
         return None
     return (f"the policy was trained on {len(stale)} dataset(s) recorded on another kitchen model than this "
-            f"evaluation's ({kitchen}): {named_datasets(prov, stale)}; its success here is measured on scenes it was not trained on")
+            f"evaluation's ({kitchen}): {named_datasets(prov, stale)}; its success here is measured on scenes it "
+            "was not trained on")

@@ -21,18 +21,32 @@ def binomial_stderr(successes: int, n: int) -> float:
     return math.sqrt(p * (1.0 - p) / n)
 
 
-def task_entry(task: str, category: str, success, length) -> dict:
-    """Per-task summary from per-episode ``success`` (bools) and ``length`` (control steps)."""
+def _rate(successes: int, n: int) -> dict:
+    return {"successes": successes, "episodes": n, "success_rate": successes / n,
+            "stderr": binomial_stderr(successes, n)}
+
+
+def task_entry(task: str, category: str, success, length, slots=None) -> dict:
+    """Per-task summary from per-episode ``success`` (bools) and ``length`` (control steps). With per-episode
+    ``slots`` (the templated part of each episode's instruction: the drawer's fixture, the burner, the rack's
+    direction; None for a task without one) it also holds ``by_slot``: {value: successes, episodes, rate, s.e.}
+    in order of first appearance, which shows whether a policy follows the instruction or one favourite."""
     success = [bool(s) for s in success]
     n = len(success)
     if n == 0:
         raise ValueError(f"task {task!r}: no episodes")
+    if slots is not None and len(slots) != n:
+        raise ValueError(f"task {task!r}: {len(slots)} slot values for {n} episodes")
     k = sum(success)
     lengths = [int(x) for x in length]
     ok = [x for x, s in zip(lengths, success) if s]
-    return {"task": task, "category": category, "successes": k, "episodes": n, "success_rate": k / n,
-            "stderr": binomial_stderr(k, n), "mean_length": sum(lengths) / n,
-            "mean_length_success": (sum(ok) / len(ok)) if ok else None}
+    entry = {"task": task, "category": category, **_rate(k, n), "mean_length": sum(lengths) / n,
+             "mean_length_success": (sum(ok) / len(ok)) if ok else None}
+    if slots is not None and any(v is not None for v in slots):
+        values = list(dict.fromkeys(str(v) for v in slots))
+        entry["by_slot"] = {v: _rate(sum(s for s, x in zip(success, slots) if str(x) == v),
+                                     sum(str(x) == v for x in slots)) for v in values}
+    return entry
 
 
 def category_of(task: str, categories: Mapping[str, Sequence[str]]) -> str:
@@ -95,18 +109,29 @@ def tasks_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def slots_markdown(result: dict) -> str:
+    """Success per instruction slot value of the tasks that have one ("" when none does): one row per value."""
+    lines = ["| Task | Instruction slot | Success % |", "|---|---|---|"]
+    for name, e in result["tasks"].items():
+        lines += [f"| {name} | {v} | {_cell(r)} |" for v, r in e.get("by_slot", {}).items()]
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def to_markdown(result: dict, categories: Mapping[str, Sequence[str]], image: str | None = None,
                 implemented: Collection[str] | None = None) -> str:
     """Full markdown report of one evaluation: Table I row, the tasks it covers (:func:`coverage_line`),
-    per-task table (after the picture ``image``, a path relative to the report, if given), run settings and
+    per-task table (after the picture ``image``, a path relative to the report, if given), the success per
+    instruction slot value (:func:`slots_markdown`), run settings and
     ``result["warnings"]`` (e.g. training data from another kitchen model)."""
     cfg = result.get("config", {})
     settings = ", ".join(f"{k}={v}" for k, v in cfg.items())
     picture = f"![success per task]({image})\n\n" if image else ""
     settings += "".join(f"\n\n**Warning:** {w}" for w in result.get("warnings", []))
+    slots = slots_markdown(result)
+    by_slot = f"\n## Per instruction slot\n\n{slots}\n" if slots else ""
     return (f"# Closed-loop evaluation: {result['policy']}\n\n{settings}\n\n## Table I (success %)\n\n"
             f"{table_markdown([result], categories)}\n\n{coverage_line(result, categories, implemented)}\n\n"
-            f"## Per task\n\n{picture}{tasks_markdown(result)}\n")
+            f"## Per task\n\n{picture}{tasks_markdown(result)}\n{by_slot}")
 
 
 def coverage_line(result: dict, categories: Mapping[str, Sequence[str]],

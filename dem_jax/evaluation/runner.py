@@ -80,6 +80,14 @@ def eval_instructions(task: str, templated: Sequence[str], seed: int, batch: int
             for i, text in enumerate(templated)]
 
 
+def instruction_slots(task: str, templated: Sequence[str]) -> list[str | None]:
+    """Each world's slot value (the drawer's fixture, the burner, the rack's direction, ...), read from the env's
+    templated instruction; None for a task without a slot. The report breaks success down by it."""
+    from envs.paraphrases import load_paraphrases
+    tp = load_paraphrases()[task]
+    return [tp.extract_slot(text) for text in templated]
+
+
 def kitchen_fingerprint() -> str:
     """The kitchen model the envs run (``envs.kitchen_mjcf.Kitchen.fingerprint``): results from another one are not
     comparable (the scene differs), so the report records it and ``evaluate.py`` reuses no result across it."""
@@ -165,8 +173,10 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         # layouts and expert noise of `python -m envs.expert_eval --seed <seed>` (same world count,
         # --seed-offset 0).
         state0 = env.reset(jax.random.PRNGKey(seed + 2 * b))
-        instr = eval_instructions(task, env.instruction(state0), seed, b)
-        return state0, instr, (pol.encode(instr) if pol.encode is not None else {}), jax.random.PRNGKey(seed + 2 * b + 1)
+        templated = env.instruction(state0)
+        instr = eval_instructions(task, templated, seed, b)
+        lang = pol.encode(instr) if pol.encode is not None else {}
+        return state0, (instr, instruction_slots(task, templated)), lang, jax.random.PRNGKey(seed + 2 * b + 1)
 
     pending, first = {}, {}  # task -> future of its compile / its batch-0 inputs (compile_workers > 1)
     pool = None
@@ -183,10 +193,10 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         for task in todo:
             bar.phase(task, "building the env")
             env, pol, p, ro = setup(task)
-            succ, length, seeds, texts, lat, wall, steps, compile_s = [], [], [], [], [], 0.0, 0, 0.0
+            succ, length, seeds, texts, slots, lat, wall, steps, compile_s = [], [], [], [], [], [], 0.0, 0, 0.0
             task_videos: list[str] = []
             for b in range(batches):
-                state0, instr, lang, k_roll = first.pop(task) if b == 0 and task in first else \
+                state0, (instr, slot), lang, k_roll = first.pop(task) if b == 0 and task in first else \
                     batch_inputs(env, pol, task, b)
                 if b == 0:
                     bar.phase(task, "compiling")
@@ -199,12 +209,13 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 length += out["length"][:keep].tolist()
                 seeds += out["seed"][:keep].tolist()
                 texts += instr[:keep]
+                slots += slot[:keep]
                 lat += out["policy_ms"].tolist()
                 wall += out["wall_s"]
                 steps += out["world_steps"]
                 if b == 0 and k_video:
                     task_videos = _write_videos(video_dir, task, out, range(k_video), instr, env.control_dt)
-            per_task[task] = _task_entry(task, succ, length, seeds, texts, lat, compile_s, wall, steps, n,
+            per_task[task] = _task_entry(task, succ, length, seeds, texts, slots, lat, compile_s, wall, steps, n,
                                          batches, ro.replan)
             per_task[task]["videos"] = task_videos
             _log_entry(log, label, task, per_task[task])
@@ -229,15 +240,17 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
             "videos": videos}
 
 
-def _task_entry(task, succ, length, seeds, texts, lat, compile_s, wall, steps, n, batches, replan) -> dict:
-    """A task's results entry: ``report.task_entry`` + latencies, times, world-steps and per-episode lists."""
+def _task_entry(task, succ, length, seeds, texts, slots, lat, compile_s, wall, steps, n, batches, replan) -> dict:
+    """A task's results entry: ``report.task_entry`` (with ``by_slot``) + latencies, times, world-steps and
+    per-episode lists."""
     import envs
-    entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), succ, length)
+    entry = report.task_entry(task, report.category_of(task, envs.CATEGORIES), succ, length, slots)
     entry.update(policy_ms_median=float(np.median(lat)) if lat else None,
                  policy_ms_mean=float(np.mean(lat)) if lat else None, policy_calls=len(lat),
                  compile_s=compile_s, wall_s=wall, world_steps=steps,
                  steps_per_s=steps / wall if wall > 0 else None, num_worlds=n, batches=batches, replan=replan,
-                 episode_seeds=seeds, instructions=texts, episode_success=succ, episode_length=length)
+                 episode_seeds=seeds, instructions=texts, episode_slot=slots, episode_success=succ,
+                 episode_length=length)
     return entry
 
 
@@ -296,7 +309,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video * t_n,
                        time_policy=time_policy)
     p = pol.params if params is None else params
-    res = {t: {"succ": [], "length": [], "seeds": [], "texts": [], "videos": []} for t in names}
+    res = {t: {"succ": [], "length": [], "seeds": [], "texts": [], "slots": [], "videos": []} for t in names}
     lat, wall, steps, compile_s = [], 0.0, 0, 0.0
     for b in range(math.ceil(episodes / n)):
         # World ti + j*T (task ti, its j-th world) gets the layout seed world j of a per-task run gets: the
@@ -304,10 +317,12 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
         k_reset = jax.random.PRNGKey(seed + 2 * b)
         state0 = env.reset(k_reset, seeds=jnp.repeat(env.layout_seeds(k_reset, n), t_n))
         templated = env.instruction(state0)
-        instr = [""] * (t_n * n)
+        instr, slot = [""] * (t_n * n), [None] * (t_n * n)
         for ti, task in enumerate(names):
             for j, text in enumerate(eval_instructions(task, templated[ti::t_n], seed, b)):
                 instr[ti + j * t_n] = text
+            for j, value in enumerate(instruction_slots(task, templated[ti::t_n])):
+                slot[ti + j * t_n] = value
         lang = pol.encode(instr) if pol.encode is not None else {}
         k_roll = jax.random.PRNGKey(seed + 2 * b + 1)
         if b == 0:
@@ -324,6 +339,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
             r["length"] += out["length"][idx].tolist()
             r["seeds"] += out["seed"][idx].tolist()
             r["texts"] += [instr[i] for i in idx]
+            r["slots"] += [slot[i] for i in idx]
             if b == 0 and k_video:
                 r["videos"] = _write_videos(video_dir, task, out, idx[:k_video], instr, env.control_dt)
         lat += out["policy_ms"].tolist()
@@ -332,8 +348,8 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     per_task = {}
     for task in names:  # each task's share of the one program: compile, wall time and world-steps / T
         r = res[task]
-        per_task[task] = _task_entry(task, r["succ"], r["length"], r["seeds"], r["texts"], lat, compile_s / t_n,
-                                     wall / t_n, steps // t_n, n, math.ceil(episodes / n), ro.replan)
+        per_task[task] = _task_entry(task, r["succ"], r["length"], r["seeds"], r["texts"], r["slots"], lat,
+                                     compile_s / t_n, wall / t_n, steps // t_n, n, math.ceil(episodes / n), ro.replan)
         per_task[task]["videos"] = r["videos"]
         _log_entry(log, label, task, per_task[task])
     return per_task
