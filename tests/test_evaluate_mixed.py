@@ -9,7 +9,7 @@ import pytest
 
 import envs
 from dem_jax.evaluation import evaluate
-from dem_jax.evaluation.runner import eval_instructions
+from dem_jax.evaluation.runner import eval_instructions, instruction_slots
 from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET, seed_split
 from envs.paraphrases import load_paraphrases
 
@@ -52,6 +52,10 @@ def test_one_program_evaluates_every_task_with_its_own_instructions(tmp_path):
     s0 = alone.reset(jax.random.PRNGKey(0))  # batch 0 of evaluating OpenDrawer on its own
     assert np.asarray(s0.info["seed"]).tolist() == expected[:2]
     assert r["tasks"]["OpenDrawer"]["instructions"][:2] == eval_instructions("OpenDrawer", alone.instruction(s0), 0, 0)
+    # ... and each episode's instruction slot (the drawer's fixture; the microwave task has none)
+    assert r["tasks"]["OpenDrawer"]["episode_slot"][:2] == instruction_slots("OpenDrawer", alone.instruction(s0))
+    assert sum(r["tasks"]["OpenDrawer"]["by_slot"][v]["episodes"] for v in r["tasks"]["OpenDrawer"]["by_slot"]) == 3
+    assert "by_slot" not in r["tasks"]["TurnOnMicrowave"]
     # Each world ran its own task's expert: the microwave button is pressed within ~15 control steps, the
     # drawer takes ~40 (36-40 measured) or runs out the 40.
     micro, drawer = r["tasks"]["TurnOnMicrowave"], r["tasks"]["OpenDrawer"]
