@@ -123,6 +123,26 @@ def funnel(pos, handle, normal, depth, tol_side, tol_up):
     return handle + depth * jp.clip(2.0 * s - 1.0, 0.0, 1.0) * normal
 
 
+def bar_grasp_action(ctx, d, handle, move_to, done, gain, rng, noise, bar_gap):
+    """12-D arm action of the vertical-bar grasp (OpenDrawer, SlideDishwasherRack, OpenStandMixerHead): funnel onto
+    the bar at `handle` [3] (m, world) from the front (-x) with open fingers straddling it, close once the bar is
+    centred between the pads (x within 6 mm; while the fingers are closing, gap < 7 cm, a looser tolerance keeps
+    the command: `bar_gap` = (min, max) finger gap (m) when closed on the bar is the grasp's hysteresis), then
+    carry it to `move_to` [3] (m, world) while held; once `done`, release and back off."""
+    pos, _ = ik.ee_pose(d, ctx.ids)
+    mat = rz(base_yaw(ctx, d)) @ DOWN
+    err = pos - handle
+    gap = finger_gap(ctx, d)
+    tight = (jp.abs(err[0]) < 0.006) & (jp.abs(err[1]) < 0.01) & (jp.abs(err[2]) < 0.025)
+    loose = (jp.abs(err[0]) < 0.015) & (jp.abs(err[1]) < 0.02) & (jp.abs(err[2]) < 0.04)
+    held = loose & (gap > bar_gap[0]) & (gap < bar_gap[1])
+    approach = funnel(pos, handle, jp.array([-1.0, 0.0, 0.0]), 0.09, 0.024, 0.04)
+    retreat = handle + jp.array([-0.15, 0.0, 0.05])
+    target = jp.where(done, retreat, jp.where(held, move_to, approach))
+    close = (~done) & (tight | (loose & (gap < 0.07) & (gap > bar_gap[0])))
+    return ee_action(ctx, d, target, mat, close, gain, rng, noise)
+
+
 def gripper_far(ctx, d, point, dist=0.25):
     """True when the ee site is farther than dist (m) from point [3]."""
     pos, _ = ik.ee_pose(d, ctx.ids)

@@ -1,11 +1,11 @@
 """OpenDrawer (drawers): pull the under-counter drawer open.
 
 Success (RoboCasa): drawer joint >= 0.95 of its range (0.30 m). The robot starts in front of
-the drawer. Expert: approach the vertical handle bar (16 mm deep and wide, 10 cm tall) from the
-front with open fingers straddling it (`base.funnel`: the stand-off shrinks continuously with the
-lateral error, so the target never jumps), close once the bar is centred between the pads (the
-finger gap gives the grasp hysteresis), pull along the slide axis (-x) to the end stop, release,
-back off.
+the drawer. Expert (`base.bar_grasp_action`): approach the vertical handle bar (16 mm deep and
+wide, 10 cm tall) from the front with open fingers straddling it (`base.funnel`: the stand-off
+shrinks continuously with the lateral error, so the target never jumps), close once the bar is
+centred between the pads (the finger gap gives the grasp hysteresis), pull along the slide axis
+(-x) to the end stop, release, back off.
 goal: [0] expert gain, [1] pull lead (m).
 """
 from __future__ import annotations
@@ -13,7 +13,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jp
 
-from envs import ik
 from envs import kitchen_mjcf as km
 from envs.tasks import base
 
@@ -57,22 +56,7 @@ class OpenDrawer(base.Task):
         return drawer_open(ctx, d) >= 0.95
 
     def expert(self, ctx, d, info, rng):
-        gain = info["goal"][0]
-        h = handle_pos(ctx, d)
-        pos, _ = ik.ee_pose(d, ctx.ids)
-        mat = base.rz(base.base_yaw(ctx, d)) @ base.DOWN
         done = drawer_open(ctx, d) >= 0.99
-        err = pos - h
-        gap = base.finger_gap(ctx, d)
-        # Close only with the bar centred between the pads (x within 6 mm); while the fingers are
-        # closing (gap < 7 cm) a looser tolerance keeps the command (the gap is the hysteresis).
-        tight = (jp.abs(err[0]) < 0.006) & (jp.abs(err[1]) < 0.01) & (jp.abs(err[2]) < 0.025)
-        loose = (jp.abs(err[0]) < 0.015) & (jp.abs(err[1]) < 0.02) & (jp.abs(err[2]) < 0.04)
-        held = loose & (gap > BAR_GAP[0]) & (gap < BAR_GAP[1])
-        approach = base.funnel(pos, h, jp.array([-1.0, 0.0, 0.0]), 0.09, 0.024, 0.04)
+        h = handle_pos(ctx, d)
         pull = h + jp.array([-info["goal"][1], 0.0, 0.0])
-        retreat = h + jp.array([-0.15, 0.0, 0.05])
-        target = jp.where(done, retreat, jp.where(held, pull, approach))
-        close = (~done) & (tight | (loose & (gap < 0.07) & (gap > BAR_GAP[0])))
-        return base.ee_action(ctx, d, target, mat, close, gain, rng, NOISE)
-
+        return base.bar_grasp_action(ctx, d, h, pull, done, info["goal"][0], rng, NOISE, BAR_GAP)

@@ -6,9 +6,9 @@ other end (travel 0..0.05 for out, 0.95..1 for in). The dishwasher stands under 
 (`kitchen_mjcf.DW_Y`), its door open flat; only the rack's vertical handle bar (16 mm deep and wide, 10 cm tall)
 collides with the fingers. The robot starts in front of the dishwasher.
 
-Expert (the OpenDrawer grasp): approach the bar from the front with open fingers straddling it (`base.funnel`),
-close once it is centred between the pads, move it along the slide axis `lead` past the goal (the end stop
-holds the rack), release, back off.
+Expert (the OpenDrawer grasp, `base.bar_grasp_action`): approach the bar from the front with open fingers
+straddling it (`base.funnel`), close once it is centred between the pads, move it along the slide axis `lead` past
+the goal (the end stop holds the rack), release, back off.
 goal: [0] expert gain, [1] lead (m), [2] direction (0 out, 1 in).
 """
 from __future__ import annotations
@@ -16,7 +16,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jp
 
-from envs import ik
 from envs import kitchen_mjcf as km
 from envs.tasks import base
 from envs.tasks.open_drawer import BAR_GAP, GAIN, NOISE
@@ -58,21 +57,9 @@ class SlideDishwasherRack(base.Task):
         return jp.where(info["goal"][2] > 0.5, travel <= IN, travel >= OUT)
 
     def expert(self, ctx, d, info, rng):
-        gain, lead, push_in = info["goal"][0], info["goal"][1], info["goal"][2] > 0.5
-        h = handle_pos(ctx, d)
-        pos, _ = ik.ee_pose(d, ctx.ids)
-        mat = base.rz(base.base_yaw(ctx, d)) @ base.DOWN
+        push_in = info["goal"][2] > 0.5
         travel = rack_out(ctx, d)
         done = jp.where(push_in, travel <= 0.01, travel >= 0.99)
-        err = pos - h
-        gap = base.finger_gap(ctx, d)
-        # As OpenDrawer: close only with the bar centred between the pads; the finger gap is the hysteresis.
-        tight = (jp.abs(err[0]) < 0.006) & (jp.abs(err[1]) < 0.01) & (jp.abs(err[2]) < 0.025)
-        loose = (jp.abs(err[0]) < 0.015) & (jp.abs(err[1]) < 0.02) & (jp.abs(err[2]) < 0.04)
-        held = loose & (gap > BAR_GAP[0]) & (gap < BAR_GAP[1])
-        approach = base.funnel(pos, h, jp.array([-1.0, 0.0, 0.0]), 0.09, 0.024, 0.04)
-        slide = h + jp.array([jp.where(push_in, lead, -lead), 0.0, 0.0])
-        retreat = h + jp.array([-0.15, 0.0, 0.05])
-        target = jp.where(done, retreat, jp.where(held, slide, approach))
-        close = (~done) & (tight | (loose & (gap < 0.07) & (gap > BAR_GAP[0])))
-        return base.ee_action(ctx, d, target, mat, close, gain, rng, NOISE)
+        h = handle_pos(ctx, d)
+        slide = h + jp.array([jp.where(push_in, info["goal"][1], -info["goal"][1]), 0.0, 0.0])
+        return base.bar_grasp_action(ctx, d, h, slide, done, info["goal"][0], rng, NOISE, BAR_GAP)
