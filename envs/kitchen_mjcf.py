@@ -65,6 +65,11 @@ FRIDGE_RANGE = 1.6        # door travel (rad); RoboCasa normalises by pi/2
 FRIDGE_BAR = (0.035, 0.0175, 0.95, 1.40)   # handle bar: its outer face's distance in front of the door's outer
                                            # face, half width, bottom, top (m)
 FRIDGE_BAR_IN = 0.0475    # the bar's centre line, in from the door's free edge (m)
+MIXER_Y = (2.1, 2.6)      # the mixer counter beyond the side counter (y range, m)
+MIXER_XY = ((-0.03, 0.03), (2.27, 2.43))   # stand mixer body position ranges (x offset, y; m), drawn per episode
+MIXER_HINGE = (0.70, 0.27)   # head hinge (x, z above the counter top; mixer frame, m): the head points at the robot
+MIXER_GRIP = (-0.20, 0.11)   # the head's handle post centre from the hinge (x, z; head frame, m); 16 mm square
+MIXER_RANGE = 1.0         # head tilt (rad); RoboCasa's "open" is > 0.99 of it
 
 # Palette slots: geoms sharing a slot share a random colour per episode.
 PALETTE = ("floor", "wall", "counter", "cabinet", "handle", "steel", "dark", "appliance",
@@ -114,7 +119,7 @@ def _counter_run(b: _Builder, y0: float, y1: float, top=collision.VISUAL, front=
 def _room(b: _Builder) -> str:
     b.palette["floor"] = "floor"
     g = ['<geom name="floor" type="plane" size="4 4 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
-         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, SIDE_Y[1] + 0.1, 2.4), "wall"),
+         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, MIXER_Y[1] + 0.1, 2.4), "wall"),
          *_counter_run(b, -1.5, 1.5, collision.STATIC)]
     return "\n".join(g)
 
@@ -200,7 +205,7 @@ def _cabinet(b: _Builder) -> str:
          b.box((x0 - t, y1, z0), (WALL_X, y1 + t, z1), "cabinet", collision.STATIC),
          f'<body name="cab_door" pos="{x0 - t} {y1 + t} {z0 - t}">'
          f'<joint name="cab_door" type="hinge" axis="0 0 -1" range="0 {DOOR_RANGE}" damping="1" '
-         'frictionloss="0.3"/>'
+         'frictionloss="0.15"/>'
          '<inertial pos="-0.01 -0.22 0.23" mass="1" diaginertia="0.02 0.02 0.02"/>'
          + b.box((-0.02, -(y1 - y0) - 2 * t, 0), (0.0, 0.0, z1 - z0 + 2 * t), "cabinet")
          + b.box((-0.06, -0.40, 0.06), (-0.045, -0.385, 0.20), "handle", collision.HANDLE)
@@ -280,6 +285,28 @@ def _dishwasher(b: _Builder) -> str:
     return "\n".join(g)
 
 
+def _mixer(b: _Builder) -> str:
+    """A counter run beyond the side counter with a tilt-head stand mixer on it (drawn only); the head hinges about
+    +y at its back (`MIXER_HINGE`) and only the handle post on top of its front collides (OpenStandMixerHead). The
+    joint's friction holds the head at any tilt against its weight."""
+    (hx, hz), (px, pz) = MIXER_HINGE, MIXER_GRIP
+    g = [*_counter_run(b, *MIXER_Y),
+         f'<body name="stand_mixer" pos="0 {np.mean(MIXER_XY[1])} {COUNTER_Z}">',
+         b.box((hx - 0.26, -0.09, 0), (hx + 0.07, 0.09, 0.03), "appliance"),                 # foot
+         b.box((hx - 0.04, -0.055, 0.03), (hx + 0.07, 0.055, hz), "appliance"),              # column
+         b.geom("cylinder", (0.075, 0.055), (hx - 0.16, 0, 0.085), "steel", collision.VISUAL),   # bowl
+         f'<body name="mixer_head" pos="{hx} 0 {hz}">'
+         f'<joint name="mixer_head" type="hinge" axis="0 1 0" range="0 {MIXER_RANGE}" damping="0.2" '
+         'frictionloss="0.15"/>'
+         '<inertial pos="-0.03 0 0.04" mass="0.3" diaginertia="0.003 0.003 0.003"/>'
+         + b.box((-0.27, -0.06, 0), (0.07, 0.06, 0.08), "appliance")                        # head
+         + b.box((-0.17, -0.008, -0.12), (-0.154, 0.008, 0), "steel")                      # beater shaft
+         + b.box((px - 0.008, -0.008, 0.08), (px + 0.008, 0.008, 2 * pz - 0.08), "handle", collision.HANDLE,
+                 'friction="2 0.05 0.001"')
+         + "</body></body>"]
+    return "\n".join(g)
+
+
 def _fridge(b: _Builder) -> str:
     """A fridge beyond the counter's -y end. Only the door's vertical handle bar collides with the fingers (the panel
     is drawn only, so flailing rarely shuts the door; CloseFridge pushes the bar)."""
@@ -341,7 +368,8 @@ def build(timestep: float = 0.01) -> Kitchen:
     root = robot.robosuite_assets()
     assets = "".join(f'<mesh name="{n}" file="{os.path.join(root, p)}"/>' for n, p in meshes)
     fixtures = "\n".join([_room(b), _stove(b), _sink(b), _microwave(b), _coffee(b), _prep(b),
-                          _cabinet(b), _drawer(b), _side(b), _dishwasher(b), _fridge(b), _objects(b)])
+                          _cabinet(b), _drawer(b), _side(b), _dishwasher(b), _mixer(b), _fridge(b),
+                          _objects(b)])
     xml = f"""<mujoco model="dem_kitchen">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{timestep}" integrator="implicitfast" iterations="6" ls_iterations="8">

@@ -7,9 +7,10 @@
   light_diffuse, cam_pos / cam_quat (scene camera jitter);
 - layout: what tasks need to know — `slot` int32 [5] (slot index of each counter fixture in
   kitchen_mjcf.COUNTER_FIXTURES order), `fixture_y` f32 [5] (m), `drawer_y`, `cabinet_y` (m), `pan_burner`
-  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy` f32 [2] (m).
+  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy` f32 [2] (m).
 The wall cabinet always hangs over the prep slot; the drawer sits under a random slot; the pan stands on a
-random burner; the kettle stands anywhere in `kitchen_mjcf.KETTLE_XY` on the side counter.
+random burner; the kettle stands anywhere in `kitchen_mjcf.KETTLE_XY` on the side counter, the stand mixer anywhere
+in `kitchen_mjcf.MIXER_XY` on the counter beyond it.
 """
 from __future__ import annotations
 
@@ -58,6 +59,10 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     kettle_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 1), (2,), minval=jp.array([kx0, ky0]),
                                    maxval=jp.array([kx1, ky1]))
     body_pos = body_pos.at[ids.body["kettle"], :2].set(kettle_xy)
+    (mx0, mx1), (my0, my1) = km.MIXER_XY   # ... and the stand mixer's from a third
+    mixer_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 2), (2,), minval=jp.array([mx0, my0]),
+                                  maxval=jp.array([mx1, my1]))
+    body_pos = body_pos.at[ids.body["stand_mixer"], :2].set(mixer_xy)
 
     base = jp.asarray(_PAL_BASE)
     pal = jp.clip(base + jax.random.uniform(ks[2], base.shape, minval=-1, maxval=1)
@@ -95,5 +100,5 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
                   geom_rbound=geom_rbound, geom_aabb=geom_aabb, light_pos=light_pos, light_dir=light_dir,
                   light_diffuse=light_diffuse, cam_pos=cam_pos, cam_quat=cam_quat)
     layout = dict(slot=slot, fixture_y=fixture_y, drawer_y=drawer_y, cabinet_y=prep_y, pan_burner=pan_burner,
-                  kettle_xy=kettle_xy)
+                  kettle_xy=kettle_xy, mixer_xy=mixer_xy)
     return fields, layout

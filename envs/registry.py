@@ -11,6 +11,7 @@ from envs.tasks.coffee_setup_mug import CoffeeSetupMug
 from envs.tasks.navigate_kitchen import NavigateKitchen
 from envs.tasks.open_cabinet import OpenCabinet
 from envs.tasks.open_drawer import OpenDrawer
+from envs.tasks.open_stand_mixer_head import OpenStandMixerHead
 from envs.tasks.pick_place_counter_to_cabinet import PickPlaceCounterToCabinet
 from envs.tasks.pick_place_counter_to_stove import PickPlaceCounterToStove
 from envs.tasks.pick_place_drawer_to_counter import PickPlaceDrawerToCounter
@@ -41,7 +42,7 @@ TASKS.update({cls.name: cls for cls in (PickPlaceCounterToCabinet, CoffeeSetupMu
 TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
 TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCounterToStove)})
 TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle, CloseFridge)})
-TASKS.update({cls.name: cls for cls in (SlideDishwasherRack,)})
+TASKS.update({cls.name: cls for cls in (SlideDishwasherRack, OpenStandMixerHead)})
 
 
 def _task(name):

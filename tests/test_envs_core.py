@@ -311,6 +311,51 @@ def test_slide_dishwasher_rack_init_directions_and_predicate(env, state0):
         assert bool(task.success(env.ctx, d.replace(qpos=q), i)) is want, (push_in, t)
 
 
+def test_open_stand_mixer_head_init_post_and_predicate(env, state0):
+    """The mixer stands on its counter where the layout put it, its head closed; the handle post is the head's only
+    collider, `grip_point` finds it at any tilt (checked against MuJoCo's kinematics at 0.8 rad), the gripper starts
+    in front of it, and success is tilt > 0.99 of the range; the expert's latch holds once set."""
+    import mujoco
+
+    from envs import collision, ik
+    from envs import kitchen_mjcf as km
+    from envs import layout
+    from envs.tasks import open_stand_mixer_head as osm
+    w = _world_of(env, state0, "OpenStandMixerHead")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["mixer_head"]
+    mixer = np.asarray(d.xpos[env.ids.body["stand_mixer"]])
+    np.testing.assert_allclose(mixer[:2], np.asarray(info["layout"]["mixer_xy"]), atol=1e-6)
+    assert km.MIXER_Y[0] < km.MIXER_XY[1][0] and km.MIXER_XY[1][1] < km.MIXER_Y[1]
+    assert 0.0 <= float(osm.head_open(env.ctx, d)) <= 0.05
+    head = env.ids.body["mixer_head"]
+    hits = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == head and env.mjm.geom_contype[g]]
+    assert len(hits) == 1 and env.mjm.geom_contype[hits[0]] == int(collision.HANDLE.split('"')[1]), hits
+    post = np.asarray(osm.grip_point(env.ctx, d))
+    np.testing.assert_allclose(np.asarray(d.geom_xpos[hits[0]]), post, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(osm.grip_point(env.ctx, d, d.qpos[adr])), post, atol=1e-5)
+    cpu = mujoco.MjData(env.mjm)
+    cpu.qpos[adr] = 0.8
+    mujoco.mj_kinematics(env.mjm, cpu)
+    kin = type("D", (), dict(xpos=jp.asarray(cpu.xpos), xmat=jp.asarray(cpu.xmat.reshape(-1, 3, 3))))
+    np.testing.assert_allclose(np.asarray(osm.grip_point(env.ctx, kin, jp.float32(0.8))), cpu.geom_xpos[hits[0]],
+                               atol=1e-5)
+    assert cpu.geom_xpos[hits[0]][2] > d.geom_xpos[hits[0]][2] + 0.08  # tilting lifts the post
+    ee = np.asarray(ik.ee_pose(d, env.ids)[0])
+    assert ee[0] < post[0] - 0.05 and abs(ee[1] - post[1]) < 0.15, (ee, post)  # in front of the post
+    assert not bool(task.success(env.ctx, d, info))
+    for t, want in ((0.995, True), (1.0, True), (0.985, False)):
+        assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(t * km.MIXER_RANGE)), info)) is want, t
+    assert not bool(task.latch(env.ctx, d, info))
+    assert bool(task.latch(env.ctx, d.replace(qpos=d.qpos.at[adr].set(km.MIXER_RANGE)), info))
+    assert bool(task.latch(env.ctx, d, dict(info, latch=jp.bool_(True))))  # latched stays latched
+    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
+        jax.random.split(jax.random.PRNGKey(3), 32))
+    xy, ((x0, x1), (y0, y1)) = np.asarray(lays["mixer_xy"]), km.MIXER_XY
+    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
+
+
 def test_default_impl_and_env_var(monkeypatch):
     from envs.registry import default_config, default_impl
     monkeypatch.delenv("DEM_JAX_MJX_IMPL", raising=False)
