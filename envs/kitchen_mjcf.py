@@ -14,8 +14,9 @@ button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `pre
 `SIDE_Y`, where small appliances stand: `kettle` (switch lever `kettle_switch`, hinge about y; its xy per episode).
 Under the side counter stands the `dishwasher` (door drawn open flat; top rack `dw_rack` on a slide toward the
 robot, only its handle bar collides). At the other end stands the `fridge` (door `fridge_door`, hinge about z on its
-counter side; only its handle bar `FRIDGE_BAR` collides). Later tasks (toaster oven, blender, stand mixer) get places
-beyond `SLOTS_Y` too, without changing these bodies.
+counter side; only its handle bar `FRIDGE_BAR` collides). Past the side counter, on a counter run `MIXER_Y`, stands
+the `stand_mixer` (head `mixer_head`, hinge about y at its back; only its handle post collides; its xy per episode).
+Later tasks (toaster oven, blender) get places beyond `SLOTS_Y` too, without changing these bodies.
 """
 from __future__ import annotations
 
@@ -205,7 +206,7 @@ def _cabinet(b: _Builder) -> str:
          b.box((x0 - t, y1, z0), (WALL_X, y1 + t, z1), "cabinet", collision.STATIC),
          f'<body name="cab_door" pos="{x0 - t} {y1 + t} {z0 - t}">'
          f'<joint name="cab_door" type="hinge" axis="0 0 -1" range="0 {DOOR_RANGE}" damping="1" '
-         'frictionloss="0.15"/>'
+         'frictionloss="0.3"/>'
          '<inertial pos="-0.01 -0.22 0.23" mass="1" diaginertia="0.02 0.02 0.02"/>'
          + b.box((-0.02, -(y1 - y0) - 2 * t, 0), (0.0, 0.0, z1 - z0 + 2 * t), "cabinet")
          + b.box((-0.06, -0.40, 0.06), (-0.045, -0.385, 0.20), "handle", collision.HANDLE)
