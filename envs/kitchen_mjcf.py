@@ -10,13 +10,10 @@ Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `p
 `BURNERS`), `sink` (faucet lever `faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push
 button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
-`obj` (box, pick-place), `mug`. Beyond the slots, the counter goes on (drawn only: no object goes there) to
-`SIDE_Y`, where small appliances stand: `kettle` (switch lever `kettle_switch`, hinge about y; its xy per episode).
-Under the side counter stands the `dishwasher` (door drawn open flat; top rack `dw_rack` on a slide toward the
-robot, only its handle bar collides). At the other end stands the `fridge` (door `fridge_door`, hinge about z on its
-counter side; only its handle bar `FRIDGE_BAR` collides). Past the side counter, on a counter run `MIXER_Y`, stands
-the `stand_mixer` (head `mixer_head`, hinge about y at its back; only its handle post collides; its xy per episode).
-Later tasks (toaster oven, blender) get places beyond `SLOTS_Y` too, without changing these bodies.
+`obj` (box, pick-place), `mug`. Beyond the slots (+y) stand the small appliances of `envs.appliances`: the kettle,
+the dishwasher, the stand mixer, the blender and its free `lid`. At the other end stands the `fridge` (door
+`fridge_door`, hinge about z on its counter side; only its handle bar `FRIDGE_BAR` collides). A later task (the
+toaster oven) gets a place beyond `SLOTS_Y` too, without changing these bodies.
 """
 from __future__ import annotations
 
@@ -28,11 +25,10 @@ import os
 import mujoco
 import numpy as np
 
-from envs import collision, robot
+from envs import appliances, collision, robot
+from envs.mjcf_parts import COUNTER_X, COUNTER_Z, PALETTE, WALL_X  # noqa: F401 (km.COUNTER_X etc. for the tasks)
+from envs.mjcf_parts import Builder, counter_run, look_at
 
-COUNTER_X = 0.40          # counter front edge (m)
-WALL_X = 1.00             # back wall face (m)
-COUNTER_Z = 0.90          # counter top surface (m)
 SLOTS_Y = (-1.2, -0.6, 0.0, 0.6, 1.2)
 COUNTER_FIXTURES = ("stove", "sink", "microwave", "coffee", "prep")
 KNOB_Y = (0.21, 0.07, -0.07, -0.21)   # knob offsets in the stove slot, robot's left to right
@@ -49,16 +45,6 @@ DRAWER_BIN = ((0.445, 0.90), (-0.24, 0.24), (0.635, 0.76))  # drawer inside at j
 OBJ_HALF = (0.025, 0.025, 0.035)   # nominal pick object half size (m)
 MUG_HALF = (0.032, 0.032, 0.045)
 COFFEE_SITE = (0.77, 0.0, 0.012)  # mug receptacle site in the coffee slot frame (m)
-SIDE_Y = (1.5, 2.1)       # the side counter beyond the slots (y range, m): small appliances
-KETTLE_XY = ((0.66, 0.78), (1.68, 1.92))   # kettle centre ranges (x, y; m), drawn per episode
-SWITCH = (-0.07, 0.21, 0.25)   # kettle switch hinge (x, z in the kettle frame; m), its rest tilt up (rad)
-SWITCH_LEVER = 0.06       # switch lever length toward the robot (m)
-SWITCH_THICK = 0.012      # switch lever thickness (m): its top face is this above the hinge
-SWITCH_RANGE = 0.35       # switch travel (rad); "on" at >= 0.95 of it
-DW_Y = 1.8                # dishwasher centre (y, m), under the side counter; it is SIDE_Y's width (0.6 m)
-DW_RACK_RANGE = 0.30      # top rack travel toward the robot (m); RoboCasa's "out" >= 0.95 of it, "in" <= 0.05
-DW_HANDLE = (0.433, 0.0, 0.65)   # rack handle bar centre in the rack body frame at travel 0 (m); the bar is 16 mm
-                                 # deep and wide, 10 cm tall
 FRIDGE = ((0.32, 1.0), (-2.18, -1.52), 1.80)   # fridge cabinet x, y ranges and height (m); its door hinges at
                                                # (x0, y1) and swings its free edge (-y) toward the robot (-x)
 FRIDGE_DOOR = (0.04, 0.04, 1.76)   # door thickness, bottom and top above the floor (m)
@@ -66,66 +52,17 @@ FRIDGE_RANGE = 1.6        # door travel (rad); RoboCasa normalises by pi/2
 FRIDGE_BAR = (0.035, 0.0175, 0.95, 1.40)   # handle bar: its outer face's distance in front of the door's outer
                                            # face, half width, bottom, top (m)
 FRIDGE_BAR_IN = 0.0475    # the bar's centre line, in from the door's free edge (m)
-MIXER_Y = (2.1, 2.6)      # the mixer counter beyond the side counter (y range, m)
-MIXER_XY = ((-0.03, 0.03), (2.27, 2.43))   # stand mixer body position ranges (x offset, y; m), drawn per episode
-MIXER_HINGE = (0.70, 0.27)   # head hinge (x, z above the counter top; mixer frame, m): the head points at the robot
-MIXER_GRIP = (-0.20, 0.11)   # the head's handle post centre from the hinge (x, z; head frame, m); 16 mm square
-MIXER_RANGE = 1.0         # head tilt (rad); RoboCasa's "open" is > 0.99 of it
-
-# Palette slots: geoms sharing a slot share a random colour per episode.
-PALETTE = ("floor", "wall", "counter", "cabinet", "handle", "steel", "dark", "appliance",
-           "object", "mug", "accent")
 
 
-class _Builder:
-    """Collects geom XML with names so that palette slots map to geom ids after compiling."""
-
-    def __init__(self):
-        self.palette: dict[str, str] = {}
-        self.n = 0
-
-    def geom(self, kind: str, size, pos, palette: str, cls: str, extra: str = "") -> str:
-        name = f"k{self.n}"
-        self.n += 1
-        self.palette[name] = palette
-        s = " ".join(f"{v:.4f}" for v in size)
-        p = " ".join(f"{v:.4f}" for v in pos)
-        return f'<geom name="{name}" type="{kind}" size="{s}" pos="{p}" {cls} {extra}/>'
-
-    def box(self, lo, hi, palette, cls=collision.VISUAL, extra=""):
-        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        return self.geom("box", (hi - lo) / 2, (hi + lo) / 2, palette, cls, extra)
-
-
-def _look_at(pos, target) -> str:
-    """MJCF `xyaxes` for a camera at `pos` looking at `target` (world z up)."""
-    f = np.asarray(target, float) - np.asarray(pos, float)
-    f /= np.linalg.norm(f)
-    x = np.cross(f, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(x, f)
-    return " ".join(f"{v:.4f}" for v in (*x, *y))
-
-
-def _counter_run(b: _Builder, y0: float, y1: float, top=collision.VISUAL, front=True) -> list:
-    """A run of counter from y0 to y1 (m): top (collision class `top`), cabinet front and toe kick (unless `front`
-    is False: an appliance stands under it), backsplash."""
-    g = [b.box((COUNTER_X, y0, COUNTER_Z - 0.04), (WALL_X, y1, COUNTER_Z), "counter", top)]
-    if front:
-        g += [b.box((COUNTER_X + 0.05, y0, 0.1), (WALL_X, y1, COUNTER_Z - 0.04), "cabinet"),
-              b.box((COUNTER_X + 0.09, y0, 0), (WALL_X, y1, 0.1), "dark")]
-    return g + [b.box((WALL_X - 0.01, y0, COUNTER_Z), (WALL_X, y1, COUNTER_Z + 0.5), "accent")]
-
-
-def _room(b: _Builder) -> str:
+def _room(b: Builder) -> str:
     b.palette["floor"] = "floor"
     g = ['<geom name="floor" type="plane" size="4 4 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
-         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, MIXER_Y[1] + 0.1, 2.4), "wall"),
-         *_counter_run(b, -1.5, 1.5, collision.STATIC)]
+         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, appliances.BLENDER_Y[1] + 0.1, 2.4), "wall"),
+         *counter_run(b, -1.5, 1.5, collision.STATIC)]
     return "\n".join(g)
 
 
-def _stove(b: _Builder) -> str:
+def _stove(b: Builder) -> str:
     g = [b.box((0.42, -0.3, 0), (WALL_X, 0.3, 0.02), "dark")]
     for bx, by in BURNERS:
         g.append(b.geom("cylinder", (0.09, 0.004), (bx, by, 0.022), "steel", collision.VISUAL))
@@ -150,7 +87,7 @@ def _stove(b: _Builder) -> str:
     return '<body name="stove" pos="0 0 0.9">' + "\n".join(g) + "</body>"
 
 
-def _sink(b: _Builder) -> str:
+def _sink(b: Builder) -> str:
     g = [b.box((0.52, -0.24, 0), (0.88, 0.24, 0.004), "steel"),
          b.box((0.55, -0.21, 0.0), (0.85, 0.21, 0.006), "dark"),
          b.box((0.93, -0.02, 0), (0.97, 0.02, 0.30), "steel"),
@@ -165,7 +102,7 @@ def _sink(b: _Builder) -> str:
     return '<body name="sink" pos="0 0 0.9">' + "\n".join(g) + "</body>"
 
 
-def _microwave(b: _Builder) -> str:
+def _microwave(b: Builder) -> str:
     g = [b.box((0.62, -0.25, 0), (WALL_X - 0.02, 0.25, 0.30), "appliance"),
          b.box((0.612, 0.10, 0.02), (0.62, 0.24, 0.28), "dark"),
          '<body name="mw_door" pos="0.62 -0.25 0">'
@@ -183,7 +120,7 @@ def _microwave(b: _Builder) -> str:
     return '<body name="microwave" pos="0 0 0.9">' + "\n".join(g) + "</body>"
 
 
-def _coffee(b: _Builder) -> str:
+def _coffee(b: Builder) -> str:
     g = [b.box((0.88, -0.13, 0), (WALL_X - 0.01, 0.13, 0.42), "appliance"),
          b.box((0.68, -0.11, 0.31), (0.88, 0.11, 0.42), "appliance"),
          b.geom("cylinder", (0.02, 0.015), (0.77, 0, 0.295), "steel", collision.VISUAL),
@@ -192,12 +129,12 @@ def _coffee(b: _Builder) -> str:
     return '<body name="coffee" pos="0 0 0.9">' + "\n".join(g) + "</body>"
 
 
-def _prep(b: _Builder) -> str:
+def _prep(b: Builder) -> str:
     g = [b.box((0.7, -0.25, 0), (0.9, -0.05, 0.01), "accent")]  # a cutting board
     return '<body name="prep" pos="0 0 0.9">' + "\n".join(g) + "</body>"
 
 
-def _cabinet(b: _Builder) -> str:
+def _cabinet(b: Builder) -> str:
     (x0, x1), (y0, y1), (z0, z1) = CAB_INTERIOR
     t = 0.02
     g = [b.box((x0 - t, y0 - t, z0 - t), (WALL_X, y1 + t, z0), "cabinet", collision.STATIC),
@@ -216,7 +153,7 @@ def _cabinet(b: _Builder) -> str:
     return '<body name="cabinet" pos="0 0 0">' + "\n".join(g) + "</body>"
 
 
-def _drawer(b: _Builder) -> str:
+def _drawer(b: Builder) -> str:
     (x0, x1), (y0, y1), (z0, z1) = DRAWER_BIN
     g = ['<body name="drawer" pos="0 0 0">'
          f'<joint name="drawer" type="slide" axis="-1 0 0" range="0 {DRAWER_RANGE}" damping="5" '
@@ -233,82 +170,7 @@ def _drawer(b: _Builder) -> str:
     return "\n".join(g)
 
 
-def _side(b: _Builder) -> str:
-    """The side counter (drawn only) and the kettle on it."""
-    (y0, y1), (sx, sz, tilt) = SIDE_Y, SWITCH
-    g = [*_counter_run(b, y0, y1, front=False),
-         f'<body name="kettle" pos="{np.mean(KETTLE_XY[0])} {np.mean(KETTLE_XY[1])} {COUNTER_Z}">',
-         b.geom("cylinder", (0.085, 0.01), (0, 0, 0.01), "dark", collision.VISUAL),
-         b.geom("cylinder", (0.07, 0.095), (0, 0, 0.115), "steel", collision.VISUAL),
-         b.geom("cylinder", (0.045, 0.008), (0, 0, 0.218), "dark", collision.VISUAL),
-         b.box((0.06, -0.012, 0.15), (0.115, 0.012, 0.175), "steel"),        # spout, toward the wall
-         b.box((-0.125, -0.012, 0.06), (-0.105, 0.012, 0.20), "dark"),       # handle, toward the robot
-         b.box((-0.125, -0.012, 0.19), (-0.06, 0.012, 0.205), "dark"),
-         b.box((-0.125, -0.012, 0.05), (-0.06, 0.012, 0.07), "dark"),
-         f'<body name="kettle_switch" pos="{sx} 0 {sz}" euler="0 {tilt} 0">'
-         f'<joint name="kettle_switch" type="hinge" axis="0 -1 0" range="0 {SWITCH_RANGE}" stiffness="0.5" '
-         'damping="0.01" armature="0.0005"/>'
-         f'<inertial pos="{-SWITCH_LEVER / 2} 0 0.006" mass="0.02" diaginertia="1e-6 1e-6 1e-6"/>'
-         + b.box((-SWITCH_LEVER, -0.012, 0), (0, 0.012, SWITCH_THICK), "accent", collision.HANDLE)
-         + "</body></body>"]
-    return "\n".join(g)
-
-
-def _dishwasher(b: _Builder) -> str:
-    """A dishwasher under the side counter, its door drawn open flat toward the robot. The top rack slides out by
-    -x (`DW_RACK_RANGE`); only its front handle bar collides with the fingers (SlideDishwasherRack)."""
-    hx, hy, hz = DW_HANDLE
-    x0, x1, w, zr = 0.475, 0.93, 0.26, 0.60   # rack front / back face (x), half width (y), floor top (z) (m)
-    g = [f'<body name="dishwasher" pos="0 {DW_Y} 0">',
-         b.box((COUNTER_X + 0.09, -0.30, 0), (WALL_X, 0.30, 0.10), "dark"),                 # toe kick
-         b.box((COUNTER_X + 0.05, -0.30, 0.10), (0.97, 0.30, 0.12), "steel"),              # tub floor
-         b.box((0.95, -0.30, 0.12), (0.97, 0.30, 0.86), "steel"),                          # tub back
-         b.box((COUNTER_X + 0.05, -0.30, 0.12), (0.97, -0.28, 0.86), "steel"),             # tub sides
-         b.box((COUNTER_X + 0.05, 0.28, 0.12), (0.97, 0.30, 0.86), "steel"),
-         b.box((COUNTER_X + 0.05, -0.30, 0.74), (COUNTER_X + 0.07, 0.30, 0.86), "appliance"),  # control panel
-         b.box((-0.10, -0.29, 0.08), (COUNTER_X + 0.05, 0.29, 0.11), "appliance"),          # door, open flat
-         b.box((-0.08, -0.27, 0.11), (COUNTER_X + 0.03, 0.27, 0.115), "steel"),            # its inner liner
-         b.box((0.50, -0.26, 0.25), (0.93, 0.26, 0.26), "steel"),                          # bottom rack
-         f'<body name="dw_rack" pos="0 0 0">'
-         f'<joint name="dw_rack" type="slide" axis="-1 0 0" range="0 {DW_RACK_RANGE}" damping="5" frictionloss="1"/>'
-         f'<inertial pos="{(x0 + x1) / 2} 0 {zr + 0.04}" mass="1" diaginertia="0.02 0.02 0.02"/>'
-         + b.box((x0, -w, zr - 0.005), (x1, w, zr), "steel")                               # rack floor and rails
-         + b.box((x0, -w, zr), (x1, -w + 0.01, zr + 0.08), "steel")
-         + b.box((x0, w - 0.01, zr), (x1, w, zr + 0.08), "steel")
-         + b.box((x0, -w, zr), (x0 + 0.01, w, zr + 0.08), "steel")
-         + b.box((x1 - 0.01, -w, zr), (x1, w, zr + 0.08), "steel")
-         + b.geom("cylinder", (0.04, 0.05), (0.62, -0.12, zr + 0.05), "mug", collision.VISUAL)   # two cups
-         + b.geom("cylinder", (0.04, 0.05), (0.75, 0.10, zr + 0.05), "accent", collision.VISUAL)
-         + b.box((hx - 0.008, hy - 0.008, hz - 0.05), (hx + 0.008, hy + 0.008, hz + 0.05), "handle", collision.HANDLE)
-         + b.box((hx + 0.008, hy - 0.008, hz - 0.05), (x0, hy + 0.008, hz - 0.035), "handle")
-         + b.box((hx + 0.008, hy - 0.008, hz + 0.035), (x0, hy + 0.008, hz + 0.05), "handle")
-         + "</body></body>"]
-    return "\n".join(g)
-
-
-def _mixer(b: _Builder) -> str:
-    """A counter run beyond the side counter with a tilt-head stand mixer on it (drawn only); the head hinges about
-    +y at its back (`MIXER_HINGE`) and only the handle post on top of its front collides (OpenStandMixerHead). The
-    joint's friction holds the head at any tilt against its weight."""
-    (hx, hz), (px, pz) = MIXER_HINGE, MIXER_GRIP
-    g = [*_counter_run(b, *MIXER_Y),
-         f'<body name="stand_mixer" pos="0 {np.mean(MIXER_XY[1])} {COUNTER_Z}">',
-         b.box((hx - 0.26, -0.09, 0), (hx + 0.07, 0.09, 0.03), "appliance"),                 # foot
-         b.box((hx - 0.04, -0.055, 0.03), (hx + 0.07, 0.055, hz), "appliance"),              # column
-         b.geom("cylinder", (0.075, 0.055), (hx - 0.16, 0, 0.085), "steel", collision.VISUAL),   # bowl
-         f'<body name="mixer_head" pos="{hx} 0 {hz}">'
-         f'<joint name="mixer_head" type="hinge" axis="0 1 0" range="0 {MIXER_RANGE}" damping="0.2" '
-         'frictionloss="0.15"/>'
-         '<inertial pos="-0.03 0 0.04" mass="0.3" diaginertia="0.003 0.003 0.003"/>'
-         + b.box((-0.27, -0.06, 0), (0.07, 0.06, 0.08), "appliance")                        # head
-         + b.box((-0.17, -0.008, -0.12), (-0.154, 0.008, 0), "steel")                      # beater shaft
-         + b.box((px - 0.008, -0.008, 0.08), (px + 0.008, 0.008, 2 * pz - 0.08), "handle", collision.HANDLE,
-                 'friction="2 0.05 0.001"')
-         + "</body></body>"]
-    return "\n".join(g)
-
-
-def _fridge(b: _Builder) -> str:
+def _fridge(b: Builder) -> str:
     """A fridge beyond the counter's -y end. Only the door's vertical handle bar collides with the fingers (the panel
     is drawn only, so flailing rarely shuts the door; CloseFridge pushes the bar)."""
     (x0, x1), (y0, y1), h = FRIDGE
@@ -331,7 +193,7 @@ def _fridge(b: _Builder) -> str:
     return "\n".join(g)
 
 
-def _objects(b: _Builder) -> str:
+def _objects(b: Builder) -> str:
     o = ('<body name="obj" pos="0.55 0 0.95"><freejoint name="obj"/>'
          + b.geom("box", OBJ_HALF, (0, 0, 0), "object", collision.OBJECT,
                   'mass="0.1" friction="1.5 0.01 0.001" condim="3"')
@@ -362,14 +224,15 @@ class Kitchen:
 @functools.lru_cache(maxsize=4)
 def build(timestep: float = 0.01) -> Kitchen:
     """Compiles the kitchen + PandaOmron MJCF (cached)."""
-    b = _Builder()
+    b = Builder()
     cam = (f'<camera name="scene" pos="{" ".join(map(str, SCENE_CAM_POS))}" '
-           f'xyaxes="{_look_at(SCENE_CAM_POS, SCENE_CAM_TARGET)}" fovy="60"/>')
+           f'xyaxes="{look_at(SCENE_CAM_POS, SCENE_CAM_TARGET)}" fovy="60"/>')
     body, meshes = robot.robot_mjcf(cam)
     root = robot.robosuite_assets()
     assets = "".join(f'<mesh name="{n}" file="{os.path.join(root, p)}"/>' for n, p in meshes)
     fixtures = "\n".join([_room(b), _stove(b), _sink(b), _microwave(b), _coffee(b), _prep(b),
-                          _cabinet(b), _drawer(b), _side(b), _dishwasher(b), _mixer(b), _fridge(b),
+                          _cabinet(b), _drawer(b), appliances.side(b), appliances.dishwasher(b), appliances.mixer(b),
+                          appliances.blender(b), _fridge(b),
                           _objects(b)])
     xml = f"""<mujoco model="dem_kitchen">
 <compiler angle="radian" autolimits="true"/>

@@ -7,10 +7,10 @@
   light_diffuse, cam_pos / cam_quat (scene camera jitter);
 - layout: what tasks need to know — `slot` int32 [5] (slot index of each counter fixture in
   kitchen_mjcf.COUNTER_FIXTURES order), `fixture_y` f32 [5] (m), `drawer_y`, `cabinet_y` (m), `pan_burner`
-  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy` f32 [2] (m).
+  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy`, `blender_xy` f32 [2] (m).
 The wall cabinet always hangs over the prep slot; the drawer sits under a random slot; the pan stands on a
-random burner; the kettle stands anywhere in `kitchen_mjcf.KETTLE_XY` on the side counter, the stand mixer anywhere
-in `kitchen_mjcf.MIXER_XY` on the counter beyond it.
+random burner; the kettle stands anywhere in `appliances.KETTLE_XY` on the side counter, the stand mixer anywhere
+in `appliances.MIXER_XY` on the counter beyond it, the blender anywhere in `appliances.BLENDER_XY` on the next one.
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+from envs import appliances as ap
 from envs import kitchen_mjcf as km
 
 FIELDS = ("body_pos", "geom_rgba", "geom_size", "geom_rbound", "geom_aabb", "light_pos", "light_dir",
@@ -55,14 +56,18 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     # The pan's burner from a key of its own (fold_in), so the other draws are those of the kitchen without it.
     pan_burner = jax.random.randint(jax.random.fold_in(rng, len(ks)), (), 0, len(km.BURNERS)).astype(jp.int32)
     body_pos = body_pos.at[ids.body["pan"], :2].set(jp.asarray(km.BURNERS, jp.float32)[pan_burner])
-    (kx0, kx1), (ky0, ky1) = km.KETTLE_XY   # ... and the kettle's place from another
+    (kx0, kx1), (ky0, ky1) = ap.KETTLE_XY   # ... and the kettle's place from another
     kettle_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 1), (2,), minval=jp.array([kx0, ky0]),
                                    maxval=jp.array([kx1, ky1]))
     body_pos = body_pos.at[ids.body["kettle"], :2].set(kettle_xy)
-    (mx0, mx1), (my0, my1) = km.MIXER_XY   # ... and the stand mixer's from a third
+    (mx0, mx1), (my0, my1) = ap.MIXER_XY   # ... and the stand mixer's from a third
     mixer_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 2), (2,), minval=jp.array([mx0, my0]),
                                   maxval=jp.array([mx1, my1]))
     body_pos = body_pos.at[ids.body["stand_mixer"], :2].set(mixer_xy)
+    (bx0, bx1), (by0, by1) = ap.BLENDER_XY   # ... and the blender's from a fourth
+    blender_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 3), (2,), minval=jp.array([bx0, by0]),
+                                    maxval=jp.array([bx1, by1]))
+    body_pos = body_pos.at[ids.body["blender"], :2].set(blender_xy)
 
     base = jp.asarray(_PAL_BASE)
     pal = jp.clip(base + jax.random.uniform(ks[2], base.shape, minval=-1, maxval=1)
@@ -100,5 +105,5 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
                   geom_rbound=geom_rbound, geom_aabb=geom_aabb, light_pos=light_pos, light_dir=light_dir,
                   light_diffuse=light_diffuse, cam_pos=cam_pos, cam_quat=cam_quat)
     layout = dict(slot=slot, fixture_y=fixture_y, drawer_y=drawer_y, cabinet_y=prep_y, pan_burner=pan_burner,
-                  kettle_xy=kettle_xy, mixer_xy=mixer_xy)
+                  kettle_xy=kettle_xy, mixer_xy=mixer_xy, blender_xy=blender_xy)
     return fields, layout

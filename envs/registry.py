@@ -6,6 +6,7 @@ import os
 import jax
 
 from envs.env import KitchenEnv
+from envs.tasks.close_blender_lid import CloseBlenderLid
 from envs.tasks.close_fridge import CloseFridge
 from envs.tasks.coffee_setup_mug import CoffeeSetupMug
 from envs.tasks.navigate_kitchen import NavigateKitchen
@@ -43,6 +44,7 @@ TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
 TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCounterToStove)})
 TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle, CloseFridge)})
 TASKS.update({cls.name: cls for cls in (SlideDishwasherRack, OpenStandMixerHead)})
+TASKS.update({cls.name: cls for cls in (CloseBlenderLid,)})
 
 
 def _task(name):

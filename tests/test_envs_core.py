@@ -1,6 +1,7 @@
 """Kitchen env API: shapes, rendering, jit'd reset/step, experts on a few seeds (all tasks).
 
-One mixed-task env (one world per task, 32 px) is compiled once for the whole module.
+The mixed-task env `env` (one world per task, 32 px; tests/conftest.py) is compiled once per test session and
+shared with tests/test_envs_appliances.py.
 """
 import numpy as np
 import pytest
@@ -8,19 +9,6 @@ import pytest
 import envs
 import jax
 import jax.numpy as jp
-
-RES = 32
-
-
-@pytest.fixture(scope="module")
-def env():
-    return envs.make(sorted(envs.TASKS), num_worlds=len(envs.TASKS), resolution=RES, render=True)
-
-
-@pytest.fixture(scope="module")
-def state0(env):
-    return env.reset(jax.random.PRNGKey(0))
-
 
 def test_registry_and_categories():
     names = [t for ts in envs.CATEGORIES.values() for t in ts]
@@ -31,7 +19,7 @@ def test_registry_and_categories():
         assert name in envs.CATEGORIES[cls.category]
         assert envs.default_config(name)["horizon"] == cls.horizon
     with pytest.raises(ValueError, match="not implemented"):
-        envs.make("CloseBlenderLid")
+        envs.make("CloseToasterOvenDoor")
     with pytest.raises(ValueError, match="unknown"):
         envs.make("Nope")
     with pytest.raises(ValueError, match="overrides"):
@@ -40,7 +28,7 @@ def test_registry_and_categories():
 
 def test_reset_shapes(env, state0):
     n = env.num_worlds
-    assert state0.obs["images"].shape == (n, 2, RES, RES, 3)
+    assert state0.obs["images"].shape == (n, 2, env.resolution, env.resolution, 3)
     assert state0.obs["images"].dtype == jp.uint8
     assert state0.obs["state"].shape == (n, 16) and state0.obs["state"].dtype == jp.float32
     assert state0.metrics["success"].shape == (n,)
@@ -103,22 +91,17 @@ def test_experts_succeed_few_seeds(env, key):
     assert not bool(jp.isnan(s.data.qpos).any())
 
 
-def _world_of(env, state, name):
-    names = [env.tasks[t].name for t in np.asarray(state.info["task_id"])]
-    return names.index(name)
-
-
-def test_renderer_draws_the_pick_object_at_its_worlds_size(env, state0):
+def test_renderer_draws_the_pick_object_at_its_worlds_size(env, state0, world_of):
     """Three copies of the pick-and-place world, the third with a 3x larger box: the images differ, and
     only there (the renderer used the model's nominal box size for every world before)."""
     from envs.render import Renderer
-    w = _world_of(env, state0, "PickPlaceCounterToCabinet")
+    w = world_of(env, state0, "PickPlaceCounterToCabinet")
     gid = int(env.mjm.body_geomadr[env.ids.body["obj"]])
     fields = jax.tree.map(lambda x: jp.stack([x[w], x[w], x[w]]), state0.info["fields"])
     fields["geom_size"] = fields["geom_size"].at[2, gid].multiply(3.0)
     d = state0.data
     poses = [jp.stack([x[w]] * 3) for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat)]
-    img = np.asarray(jax.jit(Renderer(env.mjm, 3, RES))(fields, *poses)).astype(np.int32)
+    img = np.asarray(jax.jit(Renderer(env.mjm, 3, env.resolution))(fields, *poses)).astype(np.int32)
     np.testing.assert_array_equal(img[0], img[1])
     assert np.abs(img[2] - img[0]).sum(-1).astype(bool).sum() > 10  # pixels the larger box covers
 
@@ -134,7 +117,7 @@ def test_a_dropped_renderer_finishes_the_render_in_flight(env, state0):
     d = state0.data
     poses = [x[:2] for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat)]
     big = jp.ones((1000, 1000), jp.float32)
-    r = Renderer(env.mjm, 2, RES)
+    r = Renderer(env.mjm, 2, env.resolution)
 
     def late(big, fields, *poses):   # the render's inputs depend on the matmuls, so it starts after them
         delay = jp.sum(jax.lax.fori_loop(0, 6, lambda i, m: jp.tanh(m @ m / 1000.0), big)) * 0.0
@@ -147,12 +130,12 @@ def test_a_dropped_renderer_finishes_the_render_in_flight(env, state0):
     np.testing.assert_array_equal(np.asarray(out), first)
 
 
-def test_turn_off_stove_init_and_predicate(env, state0):
+def test_turn_off_stove_init_and_predicate(env, state0, world_of):
     from envs import kitchen_mjcf as km
     from envs.tasks import turn_off_stove as tos
     off = tos.is_off(jp.array([0.0, 0.3, -0.3, 2 * np.pi - 0.3, 0.4, -1.0, np.pi, 2 * np.pi + 0.2]))
     assert np.asarray(off).tolist() == [True, True, True, True, False, False, False, True]
-    w = _world_of(env, state0, "TurnOffStove")
+    w = world_of(env, state0, "TurnOffStove")
     knob = int(state0.info["goal"][w, 1])
     angles = np.asarray(state0.data.qpos[w, [env.ids.fix_q[f"knob{i}"] for i in range(4)]])
     assert not bool(tos.is_off(angles[knob])), angles
@@ -160,18 +143,18 @@ def test_turn_off_stove_init_and_predicate(env, state0):
     assert km.KNOB_NAMES[knob] in env.instruction(state0)[w]
 
 
-def test_open_cabinet_and_drawer_start_closed(env, state0):
+def test_open_cabinet_and_drawer_start_closed(env, state0, world_of):
     for name, joint, limit in (("OpenCabinet", "cab_door", 0.05), ("OpenDrawer", "drawer", 0.05)):
-        w = _world_of(env, state0, name)
+        w = world_of(env, state0, name)
         assert 0.0 <= float(state0.data.qpos[w, env.ids.fix_q[joint]]) <= limit + 1e-6
 
 
-def test_pick_place_drawer_to_counter_init_and_predicate(env, state0):
+def test_pick_place_drawer_to_counter_init_and_predicate(env, state0, world_of):
     """The drawer starts open with the box in its bin, in front of the counter edge; `on_counter` holds only for a
     box resting on the counter top (not lifted 3 cm, not with its centre off the slab)."""
     from envs import kitchen_mjcf as km
     from envs.tasks import pick_place_drawer_to_counter as pdc
-    w = _world_of(env, state0, "PickPlaceDrawerToCounter")
+    w = world_of(env, state0, "PickPlaceDrawerToCounter")
     d = jax.tree.map(lambda x: x[w], state0.data)
     info = jax.tree.map(lambda x: x[w], state0.info)
     opening = float(d.qpos[env.ids.fix_q["drawer"]])
@@ -192,13 +175,13 @@ def test_pick_place_drawer_to_counter_init_and_predicate(env, state0):
         assert bool(pdc.on_counter(ctx, moved, info)) is want, pos
 
 
-def test_pick_place_counter_to_stove_init_and_predicate(env, state0):
+def test_pick_place_counter_to_stove_init_and_predicate(env, state0, world_of):
     """The pan stands on the layout's burner, the box on the counter beside the stove; `in_pan` holds only for a box
     resting on the pan floor within 7 cm of its centre (not lifted 3 cm, not 8 cm off)."""
     from envs import kitchen_mjcf as km
     from envs import layout
     from envs.tasks import pick_place_counter_to_stove as pcs
-    w = _world_of(env, state0, "PickPlaceCounterToStove")
+    w = world_of(env, state0, "PickPlaceCounterToStove")
     d = jax.tree.map(lambda x: x[w], state0.data)
     info = jax.tree.map(lambda x: x[w], state0.info)
     pan, stove = np.asarray(d.xpos[env.ids.body["pan"]]), np.asarray(d.xpos[env.ids.body["stove"]])
@@ -220,40 +203,13 @@ def test_pick_place_counter_to_stove_init_and_predicate(env, state0):
     assert set(np.asarray(lays["pan_burner"]).tolist()) == set(range(len(km.BURNERS)))
 
 
-def test_turn_on_electric_kettle_init_and_latch(env, state0):
-    """The kettle stands at the layout's place on the side counter, its lever up; the latch sets only past 0.95 of
-    the lever's travel and then holds; over a few layouts the kettle moves about its whole range."""
-    from envs import kitchen_mjcf as km
-    from envs import layout
-    from envs.tasks import turn_on_electric_kettle as tek
-    w = _world_of(env, state0, "TurnOnElectricKettle")
-    d = jax.tree.map(lambda x: x[w], state0.data)
-    info = jax.tree.map(lambda x: x[w], state0.info)
-    kettle = np.asarray(d.xpos[env.ids.body["kettle"]])
-    np.testing.assert_allclose(kettle[:2], np.asarray(info["layout"]["kettle_xy"]), atol=1e-6)
-    (x0, x1), (y0, y1) = km.KETTLE_XY
-    assert x0 <= kettle[0] <= x1 and y0 <= kettle[1] <= y1 and km.SIDE_Y[0] < y0 and y1 < km.SIDE_Y[1]
-    assert float(tek.switch_on(env.ctx, d)) < 0.95 and not bool(info["latch"])
-    top = np.asarray(tek.press_point(env.ctx, d))
-    assert top[0] < kettle[0] - 0.1 and abs(top[1] - kettle[1]) < 1e-5 and top[2] > km.COUNTER_Z + 0.2, top
-    task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["kettle_switch"]
-    for travel, want in ((0.90, False), (0.96, True)):
-        pressed = d.replace(qpos=d.qpos.at[adr].set(travel * km.SWITCH_RANGE))
-        assert bool(task.latch(env.ctx, pressed, info)) is want, travel
-    assert bool(task.latch(env.ctx, d, dict(info, latch=jp.bool_(True))))  # latched stays latched
-    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
-        jax.random.split(jax.random.PRNGKey(3), 32))
-    xy = np.asarray(lays["kettle_xy"])
-    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
-
-
-def test_close_fridge_init_bar_and_predicate(env, state0):
+def test_close_fridge_init_bar_and_predicate(env, state0, world_of):
     """The fridge door starts 0.5-1.1 rad open with its free edge toward the robot, whose gripper starts in front of
     the handle bar; the bar is the door's only collider; success holds only at <= 0.005 of pi/2 open."""
     from envs import collision, ik
     from envs import kitchen_mjcf as km
     from envs.tasks import close_fridge as cf
-    w = _world_of(env, state0, "CloseFridge")
+    w = world_of(env, state0, "CloseFridge")
     d = jax.tree.map(lambda x: x[w], state0.data)
     info = jax.tree.map(lambda x: x[w], state0.info)
     adr = env.ids.fix_q["fridge_door"]
@@ -277,83 +233,6 @@ def test_close_fridge_init_bar_and_predicate(env, state0):
     assert not bool(task.success(env.ctx, d, info))
     for angle, want in ((0.007, True), (0.0, True), (0.012, False)):
         assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(angle)), info)) is want, angle
-
-
-def test_slide_dishwasher_rack_init_directions_and_predicate(env, state0):
-    """The rack starts at the end opposite the drawn direction (both drawn over 32 seeds), the instruction names
-    the direction, the handle bar is the rack's only collider and lies below the gripper, and success is
-    travel >= 0.95 for "out", <= 0.05 for "in"."""
-    from envs import collision, ik
-    from envs import kitchen_mjcf as km
-    from envs.tasks import slide_dishwasher_rack as sdr
-    w = _world_of(env, state0, "SlideDishwasherRack")
-    d = jax.tree.map(lambda x: x[w], state0.data)
-    info = jax.tree.map(lambda x: x[w], state0.info)
-    task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["dw_rack"]
-    qpos0 = jp.asarray(env.mjm.qpos0)
-    inits = [task.init(env.ctx, jax.random.PRNGKey(i), info["layout"], qpos0) for i in range(32)]
-    push = np.array([int(i[2]) for i in inits])
-    travel = np.array([float(q[adr]) for q, _, _ in inits]) / km.DW_RACK_RANGE
-    assert 5 <= push.sum() <= 27, push  # both directions are drawn
-    assert (travel[push == 1] >= 0.95).all() and (travel[push == 0] <= 0.05).all(), (push, travel)
-    assert all(float(g[2]) == p for (_, g, _), p in zip(inits, push))
-    assert [task.instruction(i) for i in (0, 1)] == ["Slide the dishwasher rack out.", "Slide the dishwasher rack in."]
-    rack = env.ids.body["dw_rack"]
-    hits = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == rack and env.mjm.geom_contype[g]]
-    assert len(hits) == 1 and env.mjm.geom_contype[hits[0]] == int(collision.HANDLE.split('"')[1]), hits
-    np.testing.assert_allclose(np.asarray(d.geom_xpos[hits[0]]), np.asarray(sdr.handle_pos(env.ctx, d)), atol=1e-5)
-    ee = np.asarray(ik.ee_pose(d, env.ids)[0])
-    assert ee[2] > float(sdr.handle_pos(env.ctx, d)[2]) + 0.3 and abs(ee[1] - km.DW_Y) < 0.2, ee  # above the bar
-    assert not bool(task.success(env.ctx, d, info))
-    for push_in, t, want in ((0, 0.96, True), (0, 0.94, False), (1, 0.04, True), (1, 0.06, False), (1, 0.96, False)):
-        i = dict(info, goal=info["goal"].at[2].set(push_in))
-        q = d.qpos.at[adr].set(t * km.DW_RACK_RANGE)
-        assert bool(task.success(env.ctx, d.replace(qpos=q), i)) is want, (push_in, t)
-
-
-def test_open_stand_mixer_head_init_post_and_predicate(env, state0):
-    """The mixer stands on its counter where the layout put it, its head closed; the handle post is the head's only
-    collider, `grip_point` finds it at any tilt (checked against MuJoCo's kinematics at 0.8 rad), the gripper starts
-    in front of it, and success is tilt > 0.99 of the range; the expert's latch holds once set."""
-    import mujoco
-
-    from envs import collision, ik
-    from envs import kitchen_mjcf as km
-    from envs import layout
-    from envs.tasks import open_stand_mixer_head as osm
-    w = _world_of(env, state0, "OpenStandMixerHead")
-    d = jax.tree.map(lambda x: x[w], state0.data)
-    info = jax.tree.map(lambda x: x[w], state0.info)
-    task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["mixer_head"]
-    mixer = np.asarray(d.xpos[env.ids.body["stand_mixer"]])
-    np.testing.assert_allclose(mixer[:2], np.asarray(info["layout"]["mixer_xy"]), atol=1e-6)
-    assert km.MIXER_Y[0] < km.MIXER_XY[1][0] and km.MIXER_XY[1][1] < km.MIXER_Y[1]
-    assert 0.0 <= float(osm.head_open(env.ctx, d)) <= 0.05
-    head = env.ids.body["mixer_head"]
-    hits = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == head and env.mjm.geom_contype[g]]
-    assert len(hits) == 1 and env.mjm.geom_contype[hits[0]] == int(collision.HANDLE.split('"')[1]), hits
-    post = np.asarray(osm.grip_point(env.ctx, d))
-    np.testing.assert_allclose(np.asarray(d.geom_xpos[hits[0]]), post, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(osm.grip_point(env.ctx, d, d.qpos[adr])), post, atol=1e-5)
-    cpu = mujoco.MjData(env.mjm)
-    cpu.qpos[adr] = 0.8
-    mujoco.mj_kinematics(env.mjm, cpu)
-    kin = type("D", (), dict(xpos=jp.asarray(cpu.xpos), xmat=jp.asarray(cpu.xmat.reshape(-1, 3, 3))))
-    np.testing.assert_allclose(np.asarray(osm.grip_point(env.ctx, kin, jp.float32(0.8))), cpu.geom_xpos[hits[0]],
-                               atol=1e-5)
-    assert cpu.geom_xpos[hits[0]][2] > d.geom_xpos[hits[0]][2] + 0.08  # tilting lifts the post
-    ee = np.asarray(ik.ee_pose(d, env.ids)[0])
-    assert ee[0] < post[0] - 0.05 and abs(ee[1] - post[1]) < 0.15, (ee, post)  # in front of the post
-    assert not bool(task.success(env.ctx, d, info))
-    for t, want in ((0.995, True), (1.0, True), (0.985, False)):
-        assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(t * km.MIXER_RANGE)), info)) is want, t
-    assert not bool(task.latch(env.ctx, d, info))
-    assert bool(task.latch(env.ctx, d.replace(qpos=d.qpos.at[adr].set(km.MIXER_RANGE)), info))
-    assert bool(task.latch(env.ctx, d, dict(info, latch=jp.bool_(True))))  # latched stays latched
-    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
-        jax.random.split(jax.random.PRNGKey(3), 32))
-    xy, ((x0, x1), (y0, y1)) = np.asarray(lays["mixer_xy"]), km.MIXER_XY
-    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
 
 
 def test_default_impl_and_env_var(monkeypatch):

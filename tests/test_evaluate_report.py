@@ -91,13 +91,13 @@ def test_markdown_table_layout(tmp_path):
     cover = next(l for l in text.splitlines() if l.startswith("Average over"))
     assert cover.startswith("Average over 3 of the 18 tasks; each category pools its evaluated tasks (drawers: "
                             "OpenDrawer; buttons: TurnOnMicrowave; navigation: NavigateKitchen). Not evaluated: ")
-    assert "CloseBlenderLid" in cover and "OpenDrawer" not in cover.split("Not evaluated: ")[1]
+    assert "CloseToasterOvenDoor" in cover and "OpenDrawer" not in cover.split("Not evaluated: ")[1]
     assert "Not implemented yet" not in cover  # without `implemented` every missing task is "not evaluated"
     split = report.coverage_line(r, envs.CATEGORIES, implemented=envs.TASKS)
     skipped, absent = split.split(" Not evaluated: ")[1].split(" Not implemented yet: ")
     assert skipped.rstrip(".").split(", ") == [t for ts in envs.CATEGORIES.values() for t in ts
                                                if t in envs.TASKS and t not in r["tasks"]]
-    assert len(absent.rstrip(".").split(", ")) == 18 - len(envs.TASKS) and "CloseBlenderLid" in absent
+    assert len(absent.rstrip(".").split(", ")) == 18 - len(envs.TASKS) and "CloseToasterOvenDoor" in absent
     done = dict(r, tasks={t: r["tasks"]["OpenDrawer"] for t in envs.TASKS})  # every implemented task evaluated
     assert " Not evaluated" not in report.coverage_line(done, envs.CATEGORIES, implemented=envs.TASKS)
     assert "![success per task](results.png)" in text and "results.png" not in report.to_markdown(r, envs.CATEGORIES)

@@ -17,6 +17,7 @@ import abc
 import jax
 import jax.numpy as jp
 
+from envs import appliances as ap
 from envs import ik, robot
 from envs import kitchen_mjcf as km
 from envs.env import POS_SCALE, ROT_SCALE
@@ -154,11 +155,13 @@ def uniform(rng, lo, hi, shape=()):
 
 
 def park_objects(ctx, qpos, layout, rng):
-    """Puts the pick object and the mug on the prep counter (distractors)."""
+    """Puts the pick object and the mug on the prep counter (distractors) and the blender's lid on its jar."""
     k = jax.random.split(rng, 4)
     py = layout["fixture_y"][km.COUNTER_FIXTURES.index("prep")]
     z = km.COUNTER_Z
     qpos = set_free(qpos, ctx.ids.obj_q, jp.array(
         [uniform(k[0], 0.72, 0.8), py + uniform(k[1], 0.05, 0.2), z + 0.05]))
-    return set_free(qpos, ctx.ids.mug_q, jp.array(
+    qpos = set_free(qpos, ctx.ids.mug_q, jp.array(
         [uniform(k[2], 0.75, 0.85), py + uniform(k[3], -0.25, -0.1), z + 0.05]))
+    lid = jp.concatenate([layout["blender_xy"], jp.array([ap.LID_CLOSED_Z + 0.001])])
+    return set_free(qpos, ctx.ids.lid_q, lid)

@@ -1,7 +1,7 @@
 """OpenStandMixerHead (doors): tilt the stand mixer's head up.
 
-Success (RoboCasa): the head joint > 0.99 of its range (`kitchen_mjcf.MIXER_RANGE`, 1.0 rad). The mixer stands on
-the counter beyond the side counter at a random place (`kitchen_mjcf.MIXER_XY`), its head closed (0..0.05 of the
+Success (RoboCasa): the head joint > 0.99 of its range (`appliances.MIXER_RANGE`, 1.0 rad). The mixer stands on
+the counter beyond the side counter at a random place (`appliances.MIXER_XY`), its head closed (0..0.05 of the
 range) and pointing at the robot; only the vertical handle post on top of the head's front (16 mm square, 6 cm
 tall) collides with the fingers. The robot starts in front of the mixer with its torso raised.
 
@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jp
 
 from envs import ik
-from envs import kitchen_mjcf as km
+from envs import appliances as ap
 from envs.tasks import base
 from envs.tasks.open_drawer import BAR_GAP, GAIN, NOISE
 
-GRIP = jp.array([km.MIXER_GRIP[0], 0.0, km.MIXER_GRIP[1]])   # post centre in the head frame (m)
+GRIP = jp.array([ap.MIXER_GRIP[0], 0.0, ap.MIXER_GRIP[1]])   # post centre in the head frame (m)
 START = ((-0.54, -0.48), (-0.08, 0.08), (-0.06, 0.06), (0.26, 0.32))   # robot x (from the post), y (from the
                                                                        # mixer), yaw, torso ranges (m, rad)
 LEAD = 0.10         # carry target ahead of the head's tilt (rad)
@@ -32,8 +32,8 @@ SLIP = 0.015        # how far along the post (m) from its centre the pads may ho
 
 
 def head_open(ctx, d):
-    """The head's tilt, 0 (closed) .. 1 (open) of kitchen_mjcf.MIXER_RANGE."""
-    return d.qpos[ctx.ids.fix_q["mixer_head"]] / km.MIXER_RANGE
+    """The head's tilt, 0 (closed) .. 1 (open) of appliances.MIXER_RANGE."""
+    return d.qpos[ctx.ids.fix_q["mixer_head"]] / ap.MIXER_RANGE
 
 
 def grip_point(ctx, d, tilt=None, local=GRIP):
@@ -66,11 +66,11 @@ class OpenStandMixerHead(base.Task):
     def init(self, ctx, rng, layout, qpos0):
         k = jax.random.split(rng, 7)
         (x0, x1), (y0, y1), (w0, w1), (t0, t1) = START
-        post_x = layout["mixer_xy"][0] + km.MIXER_HINGE[0] + km.MIXER_GRIP[0]
+        post_x = layout["mixer_xy"][0] + ap.MIXER_HINGE[0] + ap.MIXER_GRIP[0]
         qpos = base.place_robot(ctx, qpos0, post_x + base.uniform(k[0], x0, x1),
                                 layout["mixer_xy"][1] + base.uniform(k[1], y0, y1), base.uniform(k[2], w0, w1),
                                 torso=base.uniform(k[3], t0, t1))
-        qpos = qpos.at[ctx.ids.fix_q["mixer_head"]].set(base.uniform(k[4], 0.0, 0.05) * km.MIXER_RANGE)
+        qpos = qpos.at[ctx.ids.fix_q["mixer_head"]].set(base.uniform(k[4], 0.0, 0.05) * ap.MIXER_RANGE)
         qpos = base.park_objects(ctx, qpos, layout, k[5])
         goal = jp.zeros(base.GOAL_DIM).at[0].set(base.uniform(k[6], *GAIN)).at[1].set(LEAD)
         return qpos, goal, jp.int32(0)
@@ -85,6 +85,6 @@ class OpenStandMixerHead(base.Task):
         done = info["latch"]
         tilt = d.qpos[ctx.ids.fix_q["mixer_head"]]
         at = pinch_local(ctx, d)
-        carry = grip_point(ctx, d, jp.minimum(tilt + info["goal"][1], km.MIXER_RANGE + OVERSHOOT), at)
+        carry = grip_point(ctx, d, jp.minimum(tilt + info["goal"][1], ap.MIXER_RANGE + OVERSHOOT), at)
         return base.bar_grasp_action(ctx, d, grip_point(ctx, d, local=at), carry, done, info["goal"][0], rng, NOISE,
                                      BAR_GAP)

@@ -76,7 +76,7 @@ def make_goal(rng, obj_pos, obj_yaw, robot_yaw, place_xy):
 
 
 def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset, in_target,
-           place_tol=(0.02, 0.02), settle_speed=None):
+           place_tol=(0.02, 0.02), settle_speed=None, near_dist=NEAR):
     """12-D arm-mode action of the pick-and-place expert for object `body`.
 
     place_z: object-centre height to release at (m); carry_z: object-centre height while
@@ -85,7 +85,8 @@ def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset
     in_target: bool, the object is where the task wants it (once released it is left there);
     place_tol: (xy, z) distance of the object centre from the place point that allows the release (m);
     settle_speed: if set, the release also waits until the object moves slower than this (m/s), so
-    tall objects (the mug) are not let go while still swinging and tip over.
+    tall objects (the mug) are not let go while still swinging and tip over;
+    near_dist: ee distance from the grasp point that triggers closing (m; smaller for a small knob).
     """
     goal = info["goal"]
     gain, obj0, yaw_g, noise = goal[0], goal[1:4], goal[4], goal[7]
@@ -117,7 +118,7 @@ def expert(ctx, d, info, rng, body: str, place_z, carry_z, pitch, retreat_offset
     low = pos[2] < grasp[2] + HOVER - 0.02
     descend = (lateral < 0.012) | (low & (lateral < 0.03))
     t_approach = grasp + jp.array([0.0, 0.0, jp.where(descend, 0.0, HOVER)])
-    near = jp.linalg.norm(pos - grasp) < NEAR
+    near = jp.linalg.norm(pos - grasp) < near_dist
 
     # Carry (object-centre targets converted to ee targets by the measured offset).
     # Lifted: at carry height, or already carried away from where it lay (lowering onto the place point

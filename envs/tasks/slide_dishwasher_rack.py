@@ -3,7 +3,7 @@
 Success (RoboCasa): the top rack's travel >= 0.95 of its range (0.30 m) when the episode asks for "out", <= 0.05
 when it asks for "in"; the direction is drawn per episode (instruction 0 = out, 1 = in). The rack starts at the
 other end (travel 0..0.05 for out, 0.95..1 for in). The dishwasher stands under the side counter
-(`kitchen_mjcf.DW_Y`), its door open flat; only the rack's vertical handle bar (16 mm deep and wide, 10 cm tall)
+(`appliances.DW_Y`), its door open flat; only the rack's vertical handle bar (16 mm deep and wide, 10 cm tall)
 collides with the fingers. The robot starts in front of the dishwasher.
 
 Expert (the OpenDrawer grasp, `base.bar_grasp_action`): approach the bar from the front with open fingers
@@ -16,11 +16,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jp
 
-from envs import kitchen_mjcf as km
+from envs import appliances as ap
 from envs.tasks import base
 from envs.tasks.open_drawer import BAR_GAP, GAIN, NOISE
 
-HANDLE_LOCAL = jp.array(km.DW_HANDLE)   # handle bar centre in the rack body frame (m)
+HANDLE_LOCAL = jp.array(ap.DW_HANDLE)   # handle bar centre in the rack body frame (m)
 START = ((-0.27, -0.21), (-0.08, 0.08), (-0.06, 0.06))   # robot x, y (from DW_Y), yaw ranges (m, rad)
 OUT, IN = 0.95, 0.05   # success thresholds (fraction of the travel)
 
@@ -30,8 +30,8 @@ def handle_pos(ctx, d):
 
 
 def rack_out(ctx, d):
-    """The top rack's travel, 0 (in) .. 1 (out) of kitchen_mjcf.DW_RACK_RANGE."""
-    return d.qpos[ctx.ids.fix_q["dw_rack"]] / km.DW_RACK_RANGE
+    """The top rack's travel, 0 (in) .. 1 (out) of appliances.DW_RACK_RANGE."""
+    return d.qpos[ctx.ids.fix_q["dw_rack"]] / ap.DW_RACK_RANGE
 
 
 class SlideDishwasherRack(base.Task):
@@ -43,11 +43,11 @@ class SlideDishwasherRack(base.Task):
     def init(self, ctx, rng, layout, qpos0):
         k = jax.random.split(rng, 7)
         (x0, x1), (y0, y1), (w0, w1) = START
-        qpos = base.place_robot(ctx, qpos0, base.uniform(k[0], x0, x1), km.DW_Y + base.uniform(k[1], y0, y1),
+        qpos = base.place_robot(ctx, qpos0, base.uniform(k[0], x0, x1), ap.DW_Y + base.uniform(k[1], y0, y1),
                                 base.uniform(k[2], w0, w1))
         push_in = jax.random.bernoulli(k[3]).astype(jp.int32)
         start = jp.where(push_in == 1, base.uniform(k[4], OUT, 1.0), base.uniform(k[4], 0.0, IN))
-        qpos = qpos.at[ctx.ids.fix_q["dw_rack"]].set(start * km.DW_RACK_RANGE)
+        qpos = qpos.at[ctx.ids.fix_q["dw_rack"]].set(start * ap.DW_RACK_RANGE)
         qpos = base.park_objects(ctx, qpos, layout, k[5])
         goal = jp.zeros(base.GOAL_DIM).at[0].set(base.uniform(k[6], *GAIN)).at[1].set(0.05).at[2].set(push_in)
         return qpos, goal, push_in

@@ -2,7 +2,7 @@
 
 Success (RoboCasa): the switch lever reached >= 0.95 of its range, where RoboCasa's lever latches "on".
 Ours springs back up (0.35 rad travel, 2 cm at its tip), so the event is latched in info["latch"]. The
-kettle stands on the side counter (`kitchen_mjcf.SIDE_Y`) at a random place; its lever sits on top of the
+kettle stands on the side counter (`appliances.SIDE_Y`) at a random place; its lever sits on top of the
 handle, pointing at the robot. Expert: closed gripper pointing down: above the lever's tip, down onto it,
 push it to its stop, lift off.
 goal: [0] expert gain, [1] push depth below the lever's press point (m).
@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jp
 
 from envs import ik
-from envs import kitchen_mjcf as km
+from envs import appliances as ap
 from envs.tasks import base
 
 PRESS_AT = 0.012           # contact point from the lever's tip, along it (m)
@@ -24,14 +24,14 @@ ALIGNED = 0.012            # xy error (m) below which the gripper goes down onto
 
 
 def switch_on(ctx, d):
-    """The lever's travel, 0..1 of kitchen_mjcf.SWITCH_RANGE."""
-    return d.qpos[ctx.ids.fix_q["kettle_switch"]] / km.SWITCH_RANGE
+    """The lever's travel, 0..1 of appliances.SWITCH_RANGE."""
+    return d.qpos[ctx.ids.fix_q["kettle_switch"]] / ap.SWITCH_RANGE
 
 
 def press_point(ctx, d):
     """World position [3] of the lever's top surface, PRESS_AT from its tip (m)."""
     b = ctx.ids.body["kettle_switch"]
-    return d.xpos[b] + d.xmat[b] @ jp.array([PRESS_AT - km.SWITCH_LEVER, 0.0, km.SWITCH_THICK])
+    return d.xpos[b] + d.xmat[b] @ jp.array([PRESS_AT - ap.SWITCH_LEVER, 0.0, ap.SWITCH_THICK])
 
 
 class TurnOnElectricKettle(base.Task):
@@ -43,7 +43,7 @@ class TurnOnElectricKettle(base.Task):
     def init(self, ctx, rng, layout, qpos0):
         k = jax.random.split(rng, 7)
         kx, ky = layout["kettle_xy"][0], layout["kettle_xy"][1]
-        tip_x = kx + km.SWITCH[0] - km.SWITCH_LEVER   # lever tip at rest, about (m)
+        tip_x = kx + ap.SWITCH[0] - ap.SWITCH_LEVER   # lever tip at rest, about (m)
         qpos = base.place_robot(ctx, qpos0, tip_x - 0.68 + base.uniform(k[0], -0.04, 0.04),
                                 ky + base.uniform(k[1], -0.08, 0.08), base.uniform(k[2], -0.06, 0.06),
                                 torso=base.uniform(k[3], 0.10, 0.18))
