@@ -8,18 +8,34 @@ from envs import appliances as ap
 from envs import kitchen_mjcf as km
 
 
+def _world(env, state0, world_of, task):
+    """(index, data, info) of the first world running `task`."""
+    w = world_of(env, state0, task)
+    return w, jax.tree.map(lambda x: x[w], state0.data), jax.tree.map(lambda x: x[w], state0.info)
+
+
+def _placed(env, d, info, body, key, ranges, run):
+    """Position [3] of appliance `body`, checked: at the layout's `key` xy, inside `ranges` ((x0, x1), (y0, y1)),
+    which lie on the counter run `run` (y0, y1); over 32 layouts its place spreads over most of `ranges`."""
+    from envs import layout
+    pos = np.asarray(d.xpos[env.ids.body[body]])
+    np.testing.assert_allclose(pos[:2], np.asarray(info["layout"][key]), atol=1e-6)
+    (x0, x1), (y0, y1) = ranges
+    assert x0 - 1e-6 <= pos[0] <= x1 + 1e-6 and y0 - 1e-6 <= pos[1] <= y1 + 1e-6, (pos, ranges)
+    assert run[0] < y0 and y1 < run[1], (ranges, run)
+    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
+        jax.random.split(jax.random.PRNGKey(3), 32))
+    xy = np.asarray(lays[key])
+    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
+    return pos
+
+
 def test_turn_on_electric_kettle_init_and_latch(env, state0, world_of):
     """The kettle stands at the layout's place on the side counter, its lever up; the latch sets only past 0.95 of
     the lever's travel and then holds; over a few layouts the kettle moves about its whole range."""
-    from envs import layout
     from envs.tasks import turn_on_electric_kettle as tek
-    w = world_of(env, state0, "TurnOnElectricKettle")
-    d = jax.tree.map(lambda x: x[w], state0.data)
-    info = jax.tree.map(lambda x: x[w], state0.info)
-    kettle = np.asarray(d.xpos[env.ids.body["kettle"]])
-    np.testing.assert_allclose(kettle[:2], np.asarray(info["layout"]["kettle_xy"]), atol=1e-6)
-    (x0, x1), (y0, y1) = ap.KETTLE_XY
-    assert x0 <= kettle[0] <= x1 and y0 <= kettle[1] <= y1 and ap.SIDE_Y[0] < y0 and y1 < ap.SIDE_Y[1]
+    _, d, info = _world(env, state0, world_of, "TurnOnElectricKettle")
+    kettle = _placed(env, d, info, "kettle", "kettle_xy", ap.KETTLE_XY, ap.SIDE_Y)
     assert float(tek.switch_on(env.ctx, d)) < 0.95 and not bool(info["latch"])
     top = np.asarray(tek.press_point(env.ctx, d))
     assert top[0] < kettle[0] - 0.1 and abs(top[1] - kettle[1]) < 1e-5 and top[2] > km.COUNTER_Z + 0.2, top
@@ -28,10 +44,6 @@ def test_turn_on_electric_kettle_init_and_latch(env, state0, world_of):
         pressed = d.replace(qpos=d.qpos.at[adr].set(travel * ap.SWITCH_RANGE))
         assert bool(task.latch(env.ctx, pressed, info)) is want, travel
     assert bool(task.latch(env.ctx, d, dict(info, latch=jp.bool_(True))))  # latched stays latched
-    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
-        jax.random.split(jax.random.PRNGKey(3), 32))
-    xy = np.asarray(lays["kettle_xy"])
-    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
 
 
 def test_slide_dishwasher_rack_init_directions_and_predicate(env, state0, world_of):
@@ -40,9 +52,7 @@ def test_slide_dishwasher_rack_init_directions_and_predicate(env, state0, world_
     travel >= 0.95 for "out", <= 0.05 for "in"."""
     from envs import collision, ik
     from envs.tasks import slide_dishwasher_rack as sdr
-    w = world_of(env, state0, "SlideDishwasherRack")
-    d = jax.tree.map(lambda x: x[w], state0.data)
-    info = jax.tree.map(lambda x: x[w], state0.info)
+    w, d, info = _world(env, state0, world_of, "SlideDishwasherRack")
     task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["dw_rack"]
     qpos0 = jp.asarray(env.mjm.qpos0)
     inits = [task.init(env.ctx, jax.random.PRNGKey(i), info["layout"], qpos0) for i in range(32)]
@@ -72,15 +82,10 @@ def test_open_stand_mixer_head_init_post_and_predicate(env, state0, world_of):
     import mujoco
 
     from envs import collision, ik
-    from envs import layout
     from envs.tasks import open_stand_mixer_head as osm
-    w = world_of(env, state0, "OpenStandMixerHead")
-    d = jax.tree.map(lambda x: x[w], state0.data)
-    info = jax.tree.map(lambda x: x[w], state0.info)
+    _, d, info = _world(env, state0, world_of, "OpenStandMixerHead")
     task, adr = env.tasks[int(info["task_id"])], env.ids.fix_q["mixer_head"]
-    mixer = np.asarray(d.xpos[env.ids.body["stand_mixer"]])
-    np.testing.assert_allclose(mixer[:2], np.asarray(info["layout"]["mixer_xy"]), atol=1e-6)
-    assert ap.MIXER_Y[0] < ap.MIXER_XY[1][0] and ap.MIXER_XY[1][1] < ap.MIXER_Y[1]
+    _placed(env, d, info, "stand_mixer", "mixer_xy", ap.MIXER_XY, ap.MIXER_Y)
     assert 0.0 <= float(osm.head_open(env.ctx, d)) <= 0.05
     head = env.ids.body["mixer_head"]
     hits = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == head and env.mjm.geom_contype[g]]
@@ -103,10 +108,6 @@ def test_open_stand_mixer_head_init_post_and_predicate(env, state0, world_of):
     assert not bool(task.latch(env.ctx, d, info))
     assert bool(task.latch(env.ctx, d.replace(qpos=d.qpos.at[adr].set(ap.MIXER_RANGE)), info))
     assert bool(task.latch(env.ctx, d, dict(info, latch=jp.bool_(True))))  # latched stays latched
-    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
-        jax.random.split(jax.random.PRNGKey(3), 32))
-    xy, ((x0, x1), (y0, y1)) = np.asarray(lays["mixer_xy"]), ap.MIXER_XY
-    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
 
 
 def test_close_blender_lid_init_and_predicate(env, state0, world_of):
@@ -115,15 +116,10 @@ def test_close_blender_lid_init_and_predicate(env, state0, world_of):
     4 cm of its closed pose, tilted less than 7 degrees, and the gripper more than 15 cm away. In every other task's
     world the lid rests on the jar."""
     from envs import ik
-    from envs import layout
     from envs.tasks import close_blender_lid as cbl
-    w = world_of(env, state0, "CloseBlenderLid")
-    d = jax.tree.map(lambda x: x[w], state0.data)
-    info = jax.tree.map(lambda x: x[w], state0.info)
+    w, d, info = _world(env, state0, world_of, "CloseBlenderLid")
     task, lid_b = env.tasks[int(info["task_id"])], env.ids.body["lid"]
-    blender = np.asarray(d.xpos[env.ids.body["blender"]])
-    np.testing.assert_allclose(blender[:2], np.asarray(info["layout"]["blender_xy"]), atol=1e-6)
-    assert ap.BLENDER_Y[0] < ap.BLENDER_XY[1][0] and ap.BLENDER_XY[1][1] < ap.BLENDER_Y[1]
+    blender = _placed(env, d, info, "blender", "blender_xy", ap.BLENDER_XY, ap.BLENDER_Y)
     lid = np.asarray(d.xpos[lid_b])
     assert abs(lid[2] - cbl.LID_REST_Z) < 0.004 and 0.19 - 1e-4 <= abs(lid[1] - blender[1]) <= 0.24 + 1e-4, lid
     assert np.asarray(d.xmat[lid_b]).reshape(3, 3)[2, 2] > 0.999   # flat on the counter
@@ -153,7 +149,3 @@ def test_close_blender_lid_init_and_predicate(env, state0, world_of):
     geoms = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == lid_b]
     assert len(geoms) == 2 and all(env.mjm.geom_contype[g] for g in geoms)
     assert km.COUNTER_Z + ap.JAR[1] < lid[2] + (ap.LID_CLOSED_Z - cbl.LID_REST_Z)   # the closed lid above the jar
-    lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
-        jax.random.split(jax.random.PRNGKey(3), 32))
-    xy, ((x0, x1), (y0, y1)) = np.asarray(lays["blender_xy"]), ap.BLENDER_XY
-    assert (np.ptp(xy, 0) > 0.6 * np.array([x1 - x0, y1 - y0])).all(), xy
