@@ -12,8 +12,8 @@
 #             train.py run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels N  copy a wheel group only
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again)
-#   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), all tasks in one program: x 100
-#             episodes, 2 x 256^2 cameras
+#   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
+#             cameras: OpenDrawer alone, then all tasks, one program per task (8 compiles at once)
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
 # Background form (a job started with setsid outlives its call while the machine stays warm, so the
@@ -109,10 +109,12 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
     args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16"
-    run timeout 580 python evaluate.py $args --one-program --out /root/ev
-    # one program for 800 worlds is untried on a GPU: if it fails (memory), one program per task, compiles overlapping
-    [ -e /root/ev/results.json ] || [ $SECONDS -gt 480 ] || run timeout $((580 - SECONDS)) python evaluate.py $args --compile-workers 8 --out /root/ev_tasks
-    cp /root/ev/results.json "$OUT/eval_results.json" 2>/dev/null; cp /root/ev_tasks/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
+    # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. First one
+    # task alone (its results.json splits compile from rollout time), then one program per task, compiles overlapping
+    run timeout 240 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} --out /root/ev_one
+    cp /root/ev_one/results.json "$OUT/eval_one_results.json" 2>/dev/null
+    run timeout $((580 - SECONDS)) python evaluate.py $args --compile-workers 8 --out /root/ev_tasks
+    cp /root/ev_tasks/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
   sim)
     run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl jax
     run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only --impl jax
