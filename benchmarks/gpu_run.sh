@@ -7,14 +7,16 @@
 #   python benchmarks/device_assets.py
 # Device calls (carry [".whl/pN", ".gpu"]; N = the wheel group this call brings):   bash benchmarks/gpu_run.sh STEP N
 #   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
-#             its profile + compiled HLO (QUICK=1: the cached A/B only); no mujoco needed
+#             its profile + compiled HLO (QUICK=1: the cached A/B only; PROFILE=0: no profile; DSF=1: also the
+#             dynamic-slice-fusion row); no mujoco needed
 #   train 2   (all groups copied) batch 8/32/128 throughput (conv depthwise, packed) + a 2-step full-size
 #             train.py run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels N  copy a wheel group only
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
 #             cameras: OpenDrawer alone, then all tasks, one program per task (8 compiles at once)
-#   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only (JAX impl)
+#   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only, JAX then Warp impl
+#             (SIM_TIMEOUT: seconds per run, 250)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
 # Background form (a job started with setsid outlives its call while the machine stays warm, so the
 # wheel transfers overlap the inference A/B):
@@ -64,11 +66,13 @@ PY
     echo "$best" > /root/work/best.txt; say "fastest cached variant: $best"
     # packed weights cost ~100 device copies per call (a cuBLAS operand sliced out of the buffer is copied
     # first, run D's profile): XLA's dynamic-slice fusion lets the library call read the slice in place
-    XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_dynamic_slice_fusion=true" run timeout 150 python -m dem_jax.bench \
+    # (run E, 2026-12-19: no gain, so only with DSF=1)
+    [ -n "$DSF" ] && XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_dynamic_slice_fusion=true" run timeout 150 python -m dem_jax.bench \
       latency --config full --rows cached --json "$OUT/lat_cached_dsf.json" --variants "$(echo taps+packed,$best | tr , "\n" | sort -u | paste -sd,)"
     [ -n "$QUICK" ] && exit 0  # QUICK=1: the cached A/B only
     run timeout 110 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
       --variants "$best"
+    [ "${PROFILE:-1}" = 0 ] && exit 0  # PROFILE=0: no profile
     run timeout 110 python -m dem_jax.profiling --config full --variant "$best" --calls 30 --out /root/work/prof
     cp /root/work/prof/profile_summary.json "$OUT/prof_best.json"; gzip -c /root/work/prof/hlo.txt > "$OUT/hlo_best.txt.gz" ;;
   train)
@@ -116,10 +120,11 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     run timeout $((580 - SECONDS)) python evaluate.py $args --compile-workers 8 --out /root/ev_tasks
     cp /root/ev_tasks/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
   sim)
-    run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl jax
-    run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only --impl jax
+    t=${SIM_TIMEOUT:-250}  # seconds per run
+    run timeout $t python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl jax
     # the Warp impl with the env's contact buffers and per-world static geoms (valid since 2026-12-17)
-    run timeout 250 python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl warp
-    run timeout 250 python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only --impl warp ;;
+    run timeout $t python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl warp
+    run timeout $t python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only --impl jax
+    run timeout $t python -m envs.bench --worlds 4096 --resolution 64 --steps 16 --physics-only --impl warp ;;
   *) echo "usage: bash benchmarks/gpu_run.sh infer|train|wheels|install|demos|eval|sim|bg-infer|bg-eval|poll [wheel group | job]"; exit 2 ;;
 esac
