@@ -4,7 +4,9 @@ about y; its xy per episode) and the `dishwasher` under it (door drawn open flat
 toward the robot, only its handle bar collides); past it the counter run `MIXER_Y` (drawn only) with the
 `stand_mixer` (head `mixer_head`, hinge about y at its back; only its handle post collides; its xy per episode);
 then the counter run `BLENDER_Y`, whose top collides, with the `blender` (its jar's top collides; its xy per
-episode) and the free `lid` (a square plate with a knob on top, where the fingers pinch it).
+episode) and the free `lid` (a square plate with a knob on top, where the fingers pinch it); last the counter run
+`TOASTER_Y` (drawn only) with the `toaster_oven` (door `to_door`, hinge about y at its front bottom edge; only the
+door's handle bar collides; its xy per episode).
 
 Frames as in `envs.kitchen_mjcf`: x from the robot to the wall, z up, positions in m.
 """
@@ -37,6 +39,14 @@ LID_PLATE = (0.066, 0.008)   # lid plate half width (square) and half thickness 
 LID_KNOB = (0.02, 0.02)   # knob on the plate's centre: half width (square) and half height (m)
 LID_GRIP = 0.028          # the lid body's origin (where the fingers pinch the knob) above the plate's top (m)
 LID_CLOSED_Z = COUNTER_Z + JAR[1] + 2 * LID_PLATE[1] + LID_GRIP   # lid origin height when on the jar (m, world)
+TOASTER_Y = (3.4, 4.0)    # the toaster oven's counter run beyond the blender's (y range, m; drawn only)
+TOASTER_XY = ((0.68, 0.74), (3.60, 3.80))   # toaster oven centre ranges (x, y; m), drawn per episode
+OVEN = (0.16, 0.21, 0.25)  # oven half depth (x), half width (y) and height above the counter (m)
+TO_HINGE_Z = 0.05         # door hinge height above the counter, at the oven's front face (m)
+TO_DOOR = (0.012, 0.19, 0.17)   # door thickness, half width, height (m)
+TO_HANDLE = (0.025, 0.14, 0.145)   # handle bar (16 mm square, along y): its centre in front of the door's outer
+                                   # face, half length, height along the door from the hinge (m)
+TO_RANGE = 1.0            # door travel (rad): it opens down toward the robot and rests on its stop at 57 degrees
 
 
 def side(b: Builder) -> str:
@@ -133,4 +143,28 @@ def blender(b: Builder) -> str:
          + b.geom("box", (kw, kw, kh), (0, 0, -LID_GRIP + kh), "accent", collision.OBJECT,
                   'mass="0.02" friction="1.5 0.01 0.001" condim="3"')
          + "</body>"]
+    return "\n".join(g)
+
+
+def toaster_oven(b: Builder) -> str:
+    """The counter run `TOASTER_Y` (drawn only) and a toaster oven on it (drawn only); its door hinges about -y at
+    the front face's bottom (`TO_HINGE_Z`), so opening tips its top toward the robot; only the horizontal handle bar
+    near the door's top collides (CloseToasterOvenDoor pushes it). The joint's friction holds the door at any angle
+    against its weight."""
+    (dx, dy, h), (t, w, dh), (hx, hw, hz) = OVEN, TO_DOOR, TO_HANDLE
+    g = [*counter_run(b, *TOASTER_Y),
+         f'<body name="toaster_oven" pos="{np.mean(TOASTER_XY[0])} {np.mean(TOASTER_XY[1])} {COUNTER_Z}">',
+         b.box((-dx, -dy, 0.03), (dx, dy, h), "appliance"),                                 # case
+         b.box((-dx + 0.01, -dy + 0.01, 0), (-dx + 0.03, -dy + 0.03, 0.03), "dark"),        # feet
+         b.box((-dx + 0.01, dy - 0.03, 0), (-dx + 0.03, dy - 0.01, 0.03), "dark"),
+         b.box((-dx - 0.001, 0.13, 0.08), (-dx, 0.20, 0.22), "dark"),                       # control panel
+         f'<body name="to_door" pos="{-dx} {-0.02} {TO_HINGE_Z}">'
+         f'<joint name="to_door" type="hinge" axis="0 -1 0" range="0 {TO_RANGE}" damping="0.5" frictionloss="0.3"/>'
+         f'<inertial pos="{-t / 2} 0 {dh / 2}" mass="0.15" diaginertia="0.002 0.002 0.002"/>'
+         + b.box((-t, -w + 0.02, 0), (0, w - 0.02, dh), "appliance")                        # frame
+         + b.box((-t - 0.001, -w + 0.05, 0.03), (-t, w - 0.05, dh - 0.04), "dark")          # window
+         + b.box((-t - hx - 0.008, -hw, hz - 0.008), (-t - hx + 0.008, hw, hz + 0.008), "handle", collision.HANDLE)
+         + b.box((-t - hx + 0.008, -hw, hz - 0.006), (-t, -hw + 0.012, hz + 0.006), "handle")   # its posts
+         + b.box((-t - hx + 0.008, hw - 0.012, hz - 0.006), (-t, hw, hz + 0.006), "handle")
+         + "</body></body>"]
     return "\n".join(g)

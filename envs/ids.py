@@ -9,7 +9,8 @@ import numpy as np
 from envs import kitchen_mjcf, robot
 
 FIXTURE_JOINTS = ("knob0", "knob1", "knob2", "knob3", "faucet_handle", "mw_door", "mw_button",
-                  "cab_door", "drawer", "kettle_switch", "fridge_door", "dw_rack", "mixer_head")
+                  "cab_door", "drawer", "kettle_switch", "fridge_door", "dw_rack", "mixer_head",
+                  "to_door")
 
 
 @dataclasses.dataclass(frozen=True)

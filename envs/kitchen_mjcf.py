@@ -11,9 +11,9 @@ Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `p
 button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
 `obj` (box, pick-place), `mug`. Beyond the slots (+y) stand the small appliances of `envs.appliances`: the kettle,
-the dishwasher, the stand mixer, the blender and its free `lid`. At the other end stands the `fridge` (door
-`fridge_door`, hinge about z on its counter side; only its handle bar `FRIDGE_BAR` collides). A later task (the
-toaster oven) gets a place beyond `SLOTS_Y` too, without changing these bodies.
+the dishwasher, the stand mixer, the blender and its free `lid`, the toaster oven (door `to_door`). At the other end
+stands the `fridge` (door `fridge_door`, hinge about z on its counter side; only its handle bar `FRIDGE_BAR`
+collides).
 """
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ FRIDGE_BAR_IN = 0.0475    # the bar's centre line, in from the door's free edge 
 def _room(b: Builder) -> str:
     b.palette["floor"] = "floor"
     g = ['<geom name="floor" type="plane" size="4 4 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
-         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, appliances.BLENDER_Y[1] + 0.1, 2.4), "wall"),
+         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, appliances.TOASTER_Y[1] + 0.1, 2.4), "wall"),
          *counter_run(b, -1.5, 1.5, collision.STATIC)]
     return "\n".join(g)
 
@@ -232,7 +232,7 @@ def build(timestep: float = 0.01) -> Kitchen:
     assets = "".join(f'<mesh name="{n}" file="{os.path.join(root, p)}"/>' for n, p in meshes)
     fixtures = "\n".join([_room(b), _stove(b), _sink(b), _microwave(b), _coffee(b), _prep(b),
                           _cabinet(b), _drawer(b), appliances.side(b), appliances.dishwasher(b), appliances.mixer(b),
-                          appliances.blender(b), _fridge(b),
+                          appliances.blender(b), appliances.toaster_oven(b), _fridge(b),
                           _objects(b)])
     xml = f"""<mujoco model="dem_kitchen">
 <compiler angle="radian" autolimits="true"/>

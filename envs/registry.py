@@ -8,6 +8,7 @@ import jax
 from envs.env import KitchenEnv
 from envs.tasks.close_blender_lid import CloseBlenderLid
 from envs.tasks.close_fridge import CloseFridge
+from envs.tasks.close_toaster_oven_door import CloseToasterOvenDoor
 from envs.tasks.coffee_setup_mug import CoffeeSetupMug
 from envs.tasks.navigate_kitchen import NavigateKitchen
 from envs.tasks.open_cabinet import OpenCabinet
@@ -44,7 +45,7 @@ TASKS.update({cls.name: cls for cls in (OpenCabinet, TurnOffStove)})
 TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCounterToStove)})
 TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle, CloseFridge)})
 TASKS.update({cls.name: cls for cls in (SlideDishwasherRack, OpenStandMixerHead)})
-TASKS.update({cls.name: cls for cls in (CloseBlenderLid,)})
+TASKS.update({cls.name: cls for cls in (CloseBlenderLid, CloseToasterOvenDoor)})
 
 
 def _task(name):

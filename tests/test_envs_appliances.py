@@ -1,5 +1,6 @@
 """The small appliances beyond the counter slots (`envs.appliances`): each task's initial state, colliders and
-success predicate (kettle, dishwasher rack, stand mixer, blender lid), on the session's mixed-task env (conftest)."""
+success predicate (kettle, dishwasher rack, stand mixer, blender lid, toaster oven door), on the session's mixed-task
+env (conftest)."""
 import numpy as np
 
 import jax
@@ -149,3 +150,38 @@ def test_close_blender_lid_init_and_predicate(env, state0, world_of):
     geoms = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == lid_b]
     assert len(geoms) == 2 and all(env.mjm.geom_contype[g] for g in geoms)
     assert km.COUNTER_Z + ap.JAR[1] < lid[2] + (ap.LID_CLOSED_Z - cbl.LID_REST_Z)   # the closed lid above the jar
+
+
+def test_close_toaster_oven_door_init_bar_and_predicate(env, state0, world_of):
+    """The toaster oven stands on its counter where the layout put it, its door 0.90-1.00 open; the handle bar is
+    the door's only collider and `bar_point` finds it at any angle (checked against MuJoCo's kinematics at 0.5 rad);
+    shutting the door lifts the bar and moves it toward the wall; the gripper starts in front of it and above;
+    success is the door <= 0.005 of its range. In every other task's world the door is shut."""
+    import mujoco
+
+    from envs import collision, ik
+    from envs.tasks import close_toaster_oven_door as ctd
+    w, d, info = _world(env, state0, world_of, "CloseToasterOvenDoor")
+    task, adr, door = env.tasks[int(info["task_id"])], env.ids.fix_q["to_door"], env.ids.body["to_door"]
+    _placed(env, d, info, "toaster_oven", "toaster_xy", ap.TOASTER_XY, ap.TOASTER_Y)
+    assert 0.90 - 1e-6 <= float(ctd.door_open(env.ctx, d)) <= 1.0 + 1e-6
+    hits = [g for g in range(env.mjm.ngeom) if env.mjm.geom_bodyid[g] == door and env.mjm.geom_contype[g]]
+    assert len(hits) == 1 and env.mjm.geom_contype[hits[0]] == int(collision.HANDLE.split('"')[1]), hits
+    bar = np.asarray(ctd.bar_point(env.ctx, d, d.qpos[adr]))
+    np.testing.assert_allclose(np.asarray(d.geom_xpos[hits[0]]), bar, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ctd.bar_point(env.ctx, d, d.qpos[adr], 0.1)), bar - [0.1, 0, 0], atol=1e-6)
+    cpu = mujoco.MjData(env.mjm)
+    cpu.qpos[adr] = 0.5
+    mujoco.mj_kinematics(env.mjm, cpu)
+    kin = type("D", (), dict(xpos=jp.asarray(cpu.xpos)))
+    np.testing.assert_allclose(np.asarray(ctd.bar_point(env.ctx, kin, jp.float32(0.5))), cpu.geom_xpos[hits[0]],
+                               atol=1e-5)
+    shut = np.asarray(ctd.bar_point(env.ctx, d, jp.float32(0.0)))
+    assert shut[2] > bar[2] + 0.08 and shut[0] > bar[0] + 0.05, (shut, bar)   # shutting lifts the bar, inward
+    ee = np.asarray(ik.ee_pose(d, env.ids)[0])
+    assert ee[0] < bar[0] - 0.01 and ee[2] > bar[2] + 0.05 and abs(ee[1] - bar[1]) < 0.1, (ee, bar)  # in front, above
+    assert not bool(task.success(env.ctx, d, info))
+    for t, want in ((0.004, True), (0.0, True), (0.006, False)):
+        assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(t * ap.TO_RANGE)), info)) is want, t
+    others = np.delete(np.asarray(state0.data.qpos[:, adr]), w)
+    np.testing.assert_allclose(others, 0.0, atol=1e-6)

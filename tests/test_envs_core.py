@@ -19,7 +19,7 @@ def test_registry_and_categories():
         assert name in envs.CATEGORIES[cls.category]
         assert envs.default_config(name)["horizon"] == cls.horizon
     with pytest.raises(ValueError, match="not implemented"):
-        envs.make("CloseToasterOvenDoor")
+        envs.make("PickPlaceSinkToCounter")
     with pytest.raises(ValueError, match="unknown"):
         envs.make("Nope")
     with pytest.raises(ValueError, match="overrides"):

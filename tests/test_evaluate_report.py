@@ -97,7 +97,7 @@ def test_markdown_table_layout(tmp_path):
     skipped, absent = split.split(" Not evaluated: ")[1].split(" Not implemented yet: ")
     assert skipped.rstrip(".").split(", ") == [t for ts in envs.CATEGORIES.values() for t in ts
                                                if t in envs.TASKS and t not in r["tasks"]]
-    assert len(absent.rstrip(".").split(", ")) == 18 - len(envs.TASKS) and "CloseToasterOvenDoor" in absent
+    assert len(absent.rstrip(".").split(", ")) == 18 - len(envs.TASKS) and "PickPlaceSinkToCounter" in absent
     done = dict(r, tasks={t: r["tasks"]["OpenDrawer"] for t in envs.TASKS})  # every implemented task evaluated
     assert " Not evaluated" not in report.coverage_line(done, envs.CATEGORIES, implemented=envs.TASKS)
     assert "![success per task](results.png)" in text and "results.png" not in report.to_markdown(r, envs.CATEGORIES)

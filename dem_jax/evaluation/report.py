@@ -138,7 +138,7 @@ def coverage_line(result: dict, categories: Mapping[str, Sequence[str]],
                   implemented: Collection[str] | None = None) -> str:
     """Which of the categories' tasks the Table I row covers, e.g. "Average over 2 of the 18 tasks; each
     category pools its evaluated tasks (drawers: OpenDrawer; buttons: TurnOnMicrowave). Not evaluated:
-    OpenCabinet, ... Not implemented yet: CloseToasterOvenDoor, ..." (the paper's average is over all 18). Without
+    OpenCabinet, ... Not implemented yet: PickPlaceSinkToCounter, ..." (the paper's average is over all 18). Without
     ``implemented`` (e.g. ``envs.TASKS``) every missing task is listed as not evaluated."""
     known = [t for names in categories.values() for t in names]
     missing = [t for t in known if t not in result["tasks"]]
