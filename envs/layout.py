@@ -10,8 +10,8 @@
   int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy`, `blender_xy`, `toaster_xy` f32 [2] (m).
 The wall cabinet always hangs over the prep slot; the drawer sits under a random slot; the pan stands on a
 random burner; the kettle stands anywhere in `appliances.KETTLE_XY` on the side counter, the stand mixer anywhere
-in `appliances.MIXER_XY` on the counter beyond it, the blender anywhere in `appliances.BLENDER_XY` on the next one, the toaster
-oven anywhere in `appliances.TOASTER_XY` on the last.
+in `appliances.MIXER_XY` on the counter beyond it, the blender anywhere in `appliances.BLENDER_XY` on the next one,
+the toaster oven anywhere in `appliances.TOASTER_XY` on the last.
 """
 from __future__ import annotations
 
