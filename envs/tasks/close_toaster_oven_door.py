@@ -6,8 +6,9 @@ the front face's bottom and starts 0.90-1.00 open (RoboCasa's start for closing 
 robot. Only the door's horizontal handle bar (16 mm square, near its top edge) collides with the fingers.
 
 Expert (CloseFridge's push, in the vertical plane): closed gripper pointing down, the ee level with the handle: to a
-stand-off in front of the bar (-x), onto its front face, then along the door's arc `lead` ahead of the door's angle
-(the door stops at its joint limit), pressing the bar up and in; once shut, back off and up.
+stand-off 10 cm in front of the bar (-x), onto its front face once level with it within LEVEL, then along the door's
+arc `lead` ahead of the door's angle (the door stops at its joint limit), pressing DEPTH past the bar and rising no
+faster than LEVEL above it; once shut, back off and up.
 goal: [0] expert gain, [1] push lead along the arc (rad).
 """
 from __future__ import annotations
