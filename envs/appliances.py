@@ -43,6 +43,7 @@ TOASTER_Y = (3.4, 4.0)    # the toaster oven's counter run beyond the blender's 
 TOASTER_XY = ((0.68, 0.74), (3.60, 3.80))   # toaster oven centre ranges (x, y; m), drawn per episode
 OVEN = (0.16, 0.21, 0.25)  # oven half depth (x), half width (y) and height above the counter (m)
 TO_HINGE_Z = 0.05         # door hinge height above the counter, at the oven's front face (m)
+TO_DOOR_Y = -0.02         # the door's centre from the oven's (y, m): the control panel takes its right side
 TO_DOOR = (0.012, 0.19, 0.17)   # door thickness, half width, height (m)
 TO_HANDLE = (0.025, 0.14, 0.145)   # handle bar (16 mm square, along y): its centre in front of the door's outer
                                    # face, half length, height along the door from the hinge (m)
@@ -158,7 +159,7 @@ def toaster_oven(b: Builder) -> str:
          b.box((-dx + 0.01, -dy + 0.01, 0), (-dx + 0.03, -dy + 0.03, 0.03), "dark"),        # feet
          b.box((-dx + 0.01, dy - 0.03, 0), (-dx + 0.03, dy - 0.01, 0.03), "dark"),
          b.box((-dx - 0.001, 0.13, 0.08), (-dx, 0.20, 0.22), "dark"),                       # control panel
-         f'<body name="to_door" pos="{-dx} {-0.02} {TO_HINGE_Z}">'
+         f'<body name="to_door" pos="{-dx} {TO_DOOR_Y} {TO_HINGE_Z}">'
          f'<joint name="to_door" type="hinge" axis="0 -1 0" range="0 {TO_RANGE}" damping="0.5" frictionloss="0.3"/>'
          f'<inertial pos="{-t / 2} 0 {dh / 2}" mass="0.15" diaginertia="0.002 0.002 0.002"/>'
          + b.box((-t, -w + 0.02, 0), (0, w - 0.02, dh), "appliance")                        # frame

@@ -38,13 +38,18 @@ def door_open(ctx, d):
     return d.qpos[ctx.ids.fix_q["to_door"]] / ap.TO_RANGE
 
 
+def bar_offset(angle):
+    """The handle bar's centre from the hinge [3] (m, world axes) with the door at `angle` (rad open): opening turns
+    the door about -y."""
+    lx, lz = -ap.TO_DOOR[0] - ap.TO_HANDLE[0], ap.TO_HANDLE[2]   # the bar in the door frame (m)
+    c, s = jp.cos(angle), jp.sin(angle)
+    return jp.array([lx * c - lz * s, 0.0, lx * s + lz * c])
+
+
 def bar_point(ctx, d, angle, off=0.0):
     """World point [3] (m) `off` in front (-x, horizontally) of the handle bar's centre with the door at `angle`
-    (rad open). The door body's origin is the hinge; opening turns it about -y."""
-    t, (hx, _, hz) = ap.TO_DOOR[0], ap.TO_HANDLE
-    lx, lz = -t - hx, hz
-    c, s = jp.cos(angle), jp.sin(angle)
-    p = d.xpos[ctx.ids.body["to_door"]] + jp.array([lx * c - lz * s, 0.0, lx * s + lz * c])
+    (rad open). The door body's origin is the hinge."""
+    p = d.xpos[ctx.ids.body["to_door"]] + bar_offset(angle)
     return p - jp.array([off, 0.0, 0.0])
 
 
@@ -58,10 +63,9 @@ class CloseToasterOvenDoor(base.Task):
         k = jax.random.split(rng, 7)
         (x0, x1), (y0, y1), (w0, w1), (t0, t1) = START
         start = base.uniform(k[4], 0.90, 1.0) * ap.TO_RANGE
-        lx, lz = -ap.TO_DOOR[0] - ap.TO_HANDLE[0], ap.TO_HANDLE[2]   # the bar in the door frame (m)
-        bar_x = layout["toaster_xy"][0] - ap.OVEN[0] + lx * jp.cos(start) - lz * jp.sin(start)
+        bar_x = layout["toaster_xy"][0] - ap.OVEN[0] + bar_offset(start)[0]
         qpos = base.place_robot(ctx, qpos0, bar_x + base.uniform(k[0], x0, x1),
-                                layout["toaster_xy"][1] - 0.02 + base.uniform(k[1], y0, y1),
+                                layout["toaster_xy"][1] + ap.TO_DOOR_Y + base.uniform(k[1], y0, y1),
                                 base.uniform(k[2], w0, w1), torso=base.uniform(k[3], t0, t1))
         qpos = qpos.at[ctx.ids.fix_q["to_door"]].set(start)
         qpos = base.park_objects(ctx, qpos, layout, k[5])
@@ -88,6 +92,6 @@ class CloseToasterOvenDoor(base.Task):
         target = jp.where(on_bar, push, jp.where(lined & (front > 0.0), contact, standoff))
         # Behind the bar (slipped past it or started there): back out below it, to the stand-off.
         target = jp.where(front <= 0.0, standoff.at[2].set(jp.minimum(pos[2], bar[2] - 0.03)), target)
-        done = door_open(ctx, d) <= CLOSED
+        done = self.success(ctx, d, info)
         target = jp.where(done, bar_point(ctx, d, q, 0.15) + jp.array([0.0, 0.0, 0.06]), target)
         return base.ee_action(ctx, d, target, mat, jp.bool_(True), gain, rng, NOISE)
