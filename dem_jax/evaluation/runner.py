@@ -113,9 +113,11 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       seed / seed_offset: PRNG seed of resets (batch b: ``PRNGKey(seed + 2b)``), policy noise
         (``PRNGKey(seed + 2b + 1)``) and instructions / the layout seed range (default: evaluation).
       video_dir, video_episodes: write MP4s of the first ``video_episodes`` episodes of every task.
-      compile_workers: > 1 lowers every task's rollout first, then runs up to this many XLA compiles at
-        once in threads while earlier tasks roll out (each task's program is compiled separately: one
-        MJX model per task); the results are the same as with 1.
+      compile_workers: > 1: before task i rolls out, tasks i .. i + compile_workers - 1 are lowered (on this
+        thread) and their XLA compiles run in up to this many threads while earlier tasks roll out (each
+        task's program is compiled separately: one MJX model per task), so the first results (and
+        ``on_task`` saves) come after ``compile_workers`` lowerings, not after all; the results are the same
+        as with 1.
       one_program: all tasks in one mixed batch and one compiled program (module docstring).
       done: entries of tasks already evaluated with these settings (``evaluate.py``'s partial results):
         those tasks are not run again and their entries are used as they are.
@@ -179,18 +181,28 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         return state0, (instr, instruction_slots(task, templated)), lang, jax.random.PRNGKey(seed + 2 * b + 1)
 
     pending, first = {}, {}  # task -> future of its compile / its batch-0 inputs (compile_workers > 1)
-    pool = None
+    pool, ahead = None, compile_workers if compile_workers > 1 and len(todo) > 1 else 0
+    lowered = 0  # todo[:lowered] are lowered, their compiles submitted to the pool
+
+    def lower_ahead(upto: int) -> None:  # trace + lower here (Python), XLA compiles in the pool
+        nonlocal lowered
+        while lowered < min(upto, len(todo)):
+            task = todo[lowered]
+            bar.phase(task, "lowering")
+            env, pol, p, ro = setup(task)
+            first[task] = batch_inputs(env, pol, task, 0)
+            state0, _, lang, k_roll = first[task]
+            ro.lower(p, state0, lang, k_roll)
+            pending[task] = pool.submit(ro.compile, p, state0, lang, k_roll)
+            lowered += 1
+
     try:
-        if compile_workers > 1 and len(todo) > 1:
+        if ahead:
             from concurrent.futures import ThreadPoolExecutor
             pool = ThreadPoolExecutor(max_workers=compile_workers, thread_name_prefix="eval-compile")
-            for task in todo:  # trace + lower here (Python), XLA compiles in the pool
-                env, pol, p, ro = setup(task)
-                first[task] = batch_inputs(env, pol, task, 0)
-                state0, _, lang, k_roll = first[task]
-                ro.lower(p, state0, lang, k_roll)
-                pending[task] = pool.submit(ro.compile, p, state0, lang, k_roll)
-        for task in todo:
+        for i, task in enumerate(todo):
+            if ahead:  # a window of `ahead` tasks: this one and the next ones lowered, compiling meanwhile
+                lower_ahead(i + ahead)
             bar.phase(task, "building the env")
             env, pol, p, ro = setup(task)
             succ, length, seeds, texts, slots, lat, wall, steps, compile_s = [], [], [], [], [], [], 0.0, 0, 0.0
