@@ -164,3 +164,16 @@ def test_evaluate_rejects_bad_input():
         evaluate("zero", tasks=["NoSuchTask"])
     with pytest.raises(ValueError, match="video_dir"):
         evaluate("zero", tasks=[TASK], video_episodes=1)
+
+
+def test_rollout_times_the_policy_on_the_cpu_backend_only(monkeypatch):
+    """On GPUs the ordered callbacks' timestamps do not bracket the device work: no in-loop clock there."""
+    env = CounterEnv([2.5, 0.5], horizon=6)
+    assert Rollout(env, chunk_policy(2), replan=2).time_policy
+    assert not Rollout(env, chunk_policy(2), replan=2, time_policy=False).time_policy
+    with monkeypatch.context() as m:
+        m.setattr(jax, "default_backend", lambda: "gpu")
+        ro = Rollout(env, chunk_policy(2), replan=2)
+    assert not ro.time_policy
+    out = ro(ro.policy.params, env.reset(jax.random.PRNGKey(0)), {}, jax.random.PRNGKey(1))
+    assert out["success"].all() and len(out["policy_ms"]) == 0

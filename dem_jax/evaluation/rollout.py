@@ -11,7 +11,10 @@ is done the remaining chunks are skipped with ``lax.cond``.
 Rendering: image-reading policies get frames rendered on the last step of each chunk (the only frames
 they see); with ``video_worlds > 0`` every step is rendered and the first ``video_worlds`` worlds' frames
 are returned. Policy latency inside the loop is measured with ordered host callbacks around the policy
-call (``time_policy=True``). Call c draws its noise key by ``rng, key = split(rng)`` (c + 1 times from the
+call (``time_policy=True``), on the CPU backend only: on a GPU the callbacks' timestamps did not bracket the
+device work (NVIDIA H200, 2026-12-20: a 0.40 ms median for the full-size DEM on 100 worlds, whose vision
+tower alone is ~7 TFLOP, >= 7 ms at that card's bf16 peak), so there they are left out and
+``policy_ms`` is empty (time the call with ``python -m dem_jax.bench latency --batch N``). Call c draws its noise key by ``rng, key = split(rng)`` (c + 1 times from the
 rollout's ``rng``), the key chain of ``envs.expert_eval``.
 """
 from __future__ import annotations
@@ -61,7 +64,7 @@ class Rollout:
       replan: actions executed per policy call (validated against the chunk; H = 1 -> 1).
       max_steps: control steps per episode (default and maximum: ``env.horizon``).
       video_worlds: number of leading worlds whose frames are returned (0: none).
-      time_policy: measure policy-call latency with host callbacks.
+      time_policy: measure policy-call latency with host callbacks (CPU backend only; elsewhere ignored).
     """
 
     def __init__(self, env, policy: PolicyFn, replan: int | None = None, max_steps: int | None = None,
@@ -80,7 +83,7 @@ class Rollout:
         self.replan = policy.replan_steps(replan)
         self.num_chunks = math.ceil(self.max_steps / self.replan)
         self.video_worlds = int(video_worlds)
-        self.time_policy = time_policy
+        self.time_policy = bool(time_policy) and jax.default_backend() == "cpu"
         self.clock = _Clock()
         self._jit = jax.jit(self._run)
         self._compiled = None
