@@ -14,7 +14,8 @@
 #   wheels N  copy a wheel group only
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
-#             cameras: OpenDrawer alone, then all tasks, one program per task (8 compiles at once)
+#             cameras: OpenDrawer alone, then all tasks, one program per task (EVAL_WORKERS compiles at once, 1;
+#             EVAL_TIMEOUT s, in the background 1500: the job outlives its call, polls fetch eval_tasks.tgz)
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only, JAX then Warp impl
 #             (SIM_TIMEOUT: seconds per run, 250)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
@@ -32,7 +33,8 @@
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
-run() { say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module " | tee -a "$OUT/log.txt"; }
+run() {  # Warp's "Module ... (compiled)" lines stay: they show a kernel build (the first use on a machine)
+  say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module .*(cached)" | tee -a "$OUT/log.txt"; }
 step=$1; group=$2
 bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, outputs in /root/work/NAME
   mkdir -p /root/work/"$1"; say "background $1: gpu_run.sh $2"
@@ -45,6 +47,7 @@ copy_repo() {  # this call's checkout (without the wheels) -> /root/repo, where 
 copy_out() {  # copy_out NAME: job NAME's log and output files (so far) -> $OUT
   for f in /root/work/"$1"/*; do [ -e "$f" ] && cp "$f" "$OUT/$([ "${f##*/}" = log.txt ] && echo "$1_log.txt" || echo "${f##*/}")"; done
   tail -c 20000 /root/work/"$1".log > "$OUT/$1.log"
+  [ -d /root/ev/tasks ] && tar czf "$OUT/eval_tasks.tgz" -C /root ev/tasks 2>/dev/null  # the tasks finished so far
 }
 poll() {  # poll NAME SECONDS: wait for job NAME, copying its outputs to $OUT every 30 s (a cut-off call keeps them)
   for ((i = 0; i < $2; i += 5)); do [ -e /root/work/"$1".done ] && break; sleep 5; ((i % 30 == 0)) && copy_out "$1"; done
@@ -86,7 +89,7 @@ PY
     copy_repo && QUICK=${QUICK-1} VARIANTS=$VARIANTS bg infer infer ;;  # QUICK= (empty): the full infer step
   bg-eval)
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
-    copy_repo && bg eval eval; poll eval $((${DEADLINE:-570} - SECONDS)) ;;
+    copy_repo && EVAL_TIMEOUT=${EVAL_TIMEOUT:-1500} bg eval eval; poll eval $((${DEADLINE:-570} - SECONDS)) ;;
   e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> one-program evaluation
     run python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
@@ -112,13 +115,17 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
-    args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16"
-    # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. First one
-    # task alone (its results.json splits compile from rollout time), then one program per task, compiles overlapping
-    run timeout 240 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} --out /root/ev_one
-    cp /root/ev_one/results.json "$OUT/eval_one_results.json" 2>/dev/null
-    run timeout $((580 - SECONDS)) python evaluate.py $args --compile-workers 8 --out /root/ev_tasks
-    cp /root/ev_tasks/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
+    args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16 --out /root/ev"
+    # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. Run G
+    # (2026-12-20): OpenDrawer alone did not finish in 240 s on a fresh machine (probably Warp building its
+    # render kernels on first use), then did in 142 s (compile 31.5 s, rollout 24.8 s). First one task alone (its
+    # results.json splits compile from rollout time), then every task, one program each, saved per task in
+    # /root/ev/tasks (OpenDrawer kept)
+    # (--compile-workers 8 finished no task in 545 s there: one at a time first, EVAL_WORKERS=2 to try the overlap)
+    run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
+    cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
+    run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args --compile-workers ${EVAL_WORKERS:-1}
+    cp /root/ev/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
   sim)
     t=${SIM_TIMEOUT:-250}  # seconds per run
     run timeout $t python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl jax
