@@ -15,7 +15,8 @@
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
 #             cameras: OpenDrawer alone, then all tasks, one program per task (EVAL_WORKERS compiles at once, 1;
-#             EVAL_TIMEOUT s, in the background 1500: the job outlives its call, polls fetch eval_tasks.tgz)
+#             EVAL_TIMEOUT s, in the background 1500: the job outlives its call, polls fetch eval_tasks.tgz;
+#             EVAL_ONE_PROGRAM=1: the tasks in one program)
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only, JAX then Warp impl
 #             (SIM_TIMEOUT: seconds per run, 250)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
@@ -124,8 +125,12 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     # (--compile-workers 8 finished no task in 545 s there: one at a time first, EVAL_WORKERS=2 to try the overlap)
     run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
     cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
-    run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args --compile-workers ${EVAL_WORKERS:-1}
-    cp /root/ev/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
+    # EVAL_ONE_PROGRAM=1: all tasks in one program instead (1600 worlds; run G's 100-world rollout ran at about the
+    # per-step time of run C's 1024-world bench, so more worlds per program is the throughput lever; run E's
+    # attempt included the fresh machine's kernel build)
+    more="--compile-workers ${EVAL_WORKERS:-1}"; [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
+    run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args $more
+    cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
   sim)
     t=${SIM_TIMEOUT:-250}  # seconds per run
     run timeout $t python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl jax
