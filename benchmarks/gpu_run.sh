@@ -35,7 +35,8 @@ export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JA
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
 run() {  # Warp's "Module ... (compiled)" lines stay: they show a kernel build (the first use on a machine)
-  say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module .*(cached)" | tee -a "$OUT/log.txt"; }
+  say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module .*(cached)" \
+    | tee -a "$OUT/log.txt"; }
 step=$1; group=$2
 bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, outputs in /root/work/NAME
   mkdir -p /root/work/"$1"; say "background $1: gpu_run.sh $2"
@@ -116,7 +117,8 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
-    args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16 --out /root/ev"
+    args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16"
+    args="$args --out /root/ev"
     # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. Run G
     # (2026-12-20): OpenDrawer alone did not finish in 240 s on a fresh machine (probably Warp building its
     # render kernels on first use), then did in 142 s (compile 31.5 s, rollout 24.8 s). First one task alone (its
@@ -128,7 +130,8 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     # EVAL_ONE_PROGRAM=1: all tasks in one program instead (1600 worlds; run G's 100-world rollout ran at about the
     # per-step time of run C's 1024-world bench, so more worlds per program is the throughput lever; run E's
     # attempt included the fresh machine's kernel build)
-    more="--compile-workers ${EVAL_WORKERS:-1}"; [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
+    more="--compile-workers ${EVAL_WORKERS:-1}"
+    [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
     run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args $more
     cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
   sim)

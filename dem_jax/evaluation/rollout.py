@@ -14,8 +14,9 @@ are returned. Policy latency inside the loop is measured with ordered host callb
 call (``time_policy=True``), on the CPU backend only: on a GPU the callbacks' timestamps did not bracket the
 device work (NVIDIA H200, 2026-12-20: a 0.40 ms median for the full-size DEM on 100 worlds, whose vision
 tower alone is ~7 TFLOP, >= 7 ms at that card's bf16 peak), so there they are left out and
-``policy_ms`` is empty (time the call with ``python -m dem_jax.bench latency --batch N``). Call c draws its noise key by ``rng, key = split(rng)`` (c + 1 times from the
-rollout's ``rng``), the key chain of ``envs.expert_eval``.
+``policy_ms`` is empty (time the call with ``python -m dem_jax.bench latency --batch N``). Call c draws its
+noise key by ``rng, key = split(rng)`` (c + 1 times from the rollout's ``rng``), the key chain of
+``envs.expert_eval``.
 """
 from __future__ import annotations
 
