@@ -120,13 +120,20 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16"
     args="$args --out /root/ev"
     # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. Run G
-    # (2026-12-20): OpenDrawer alone did not finish in 240 s on a fresh machine (probably Warp building its
-    # render kernels on first use), then did in 142 s (compile 31.5 s, rollout 24.8 s). First one task alone (its
-    # results.json splits compile from rollout time), then every task, one program each, saved per task in
-    # /root/ev/tasks (OpenDrawer kept)
-    # (--compile-workers 8 finished no task in 545 s there: one at a time first, EVAL_WORKERS=2 to try the overlap)
+    # (2026-12-20): OpenDrawer alone did not finish in 240 s on a fresh machine, then did in 142 s (compile 31.5 s,
+    # rollout 24.8 s) once Warp's render kernels were built and the XLA cache held entries of killed runs, so
+    # 31.5 s is a cold compile or a cache load. First OpenDrawer alone (fresh machine: both builds); then its
+    # 8-step program twice in an empty XLA cache (Warp's kernels built): the first compile_s is a cold XLA
+    # compile, the second a cache load; then every task, one program each, saved per task in /root/ev/tasks
+    # (OpenDrawer kept; --compile-workers 8 finished no task in 545 s in run G: one at a time first,
+    # EVAL_WORKERS=2 to try the overlap)
     run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
     cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
+    for k in cold warm; do
+      DEM_JAX_CACHE=/root/xla_split run timeout 300 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} \
+        --max-steps 8 --out /root/ev_$k
+      cp /root/ev_$k/results.json "$OUT/eval_8steps_${k}_results.json" 2>/dev/null
+    done
     # EVAL_ONE_PROGRAM=1: all tasks in one program instead (1600 worlds; run G's 100-world rollout ran at about the
     # per-step time of run C's 1024-world bench, so more worlds per program is the throughput lever; run E's
     # attempt included the fresh machine's kernel build)
