@@ -51,21 +51,24 @@ class CounterEnv:
         return [f"Open the drawer under the {FIXTURES[w % 3]}." for w in range(self.num_worlds)]
 
 
-def chunk_policy(n, chunk=4):
+def chunk_policy(n, chunk=4, obs_only=False):
     """Action j of a chunk moves x by j + 1 if the policy sees a frame rendered at the current step,
-    else by -100 (a stale frame makes every world fail)."""
+    else by -100 (a stale frame makes every world fail). It reads only ``state.obs``: ``obs_only=True`` gives
+    the split rollout (a shared policy program, host-driven chunks), False the single program."""
     def act(params, state, lang, rng):
         fresh = state.obs["images"][:, 0, 0, 0, 0].astype(jnp.float32) == state.obs["state"][:, 1]
         steps = jnp.arange(1, chunk + 1, dtype=jnp.float32)
         a0 = jnp.where(fresh[:, None], steps[None], -100.0) * params["gain"]
         return jnp.zeros((n, chunk, 12)).at[:, :, 0].set(a0)
     return PolicyFn("chunky", chunk, act, params={"gain": jnp.float32(1.0)},
-                    encode=lambda texts: {"n": jnp.full((len(texts),), len(texts))}, default_replan=2)
+                    encode=lambda texts: {"n": jnp.full((len(texts),), len(texts))}, default_replan=2,
+                    obs_only=obs_only)
 
 
-def test_rollout_replan_prefix_lengths_and_fresh_frames():
+@pytest.mark.parametrize("obs_only", [False, True])
+def test_rollout_replan_prefix_lengths_and_fresh_frames(obs_only):
     env = CounterEnv([2.5, 100.0, 0.5], horizon=10)
-    ro = Rollout(env, chunk_policy(3), replan=2, max_steps=7)
+    ro = Rollout(env, chunk_policy(3, obs_only=obs_only), replan=2, max_steps=7)
     out = ro(ro.policy.params, env.reset(jax.random.PRNGKey(0)), {}, jax.random.PRNGKey(1))
     # Executed actions 1, 2, 1, 2, ...: x = 1, 3 -> world 0 succeeds at step 2; world 2 at step 1.
     np.testing.assert_array_equal(out["success"], [True, False, True])
@@ -75,9 +78,10 @@ def test_rollout_replan_prefix_lengths_and_fresh_frames():
     assert np.all(out["seed"] >= EVAL_SEED_OFFSET)
 
 
-def test_rollout_stale_frames_fail_and_gain_is_an_argument():
+@pytest.mark.parametrize("obs_only", [False, True])
+def test_rollout_stale_frames_fail_and_gain_is_an_argument(obs_only):
     env = CounterEnv([2.5, 0.5], horizon=6)
-    ro = Rollout(env, chunk_policy(2), replan=2)
+    ro = Rollout(env, chunk_policy(2, obs_only=obs_only), replan=2)
     state0, key = env.reset(jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
     out = ro({"gain": jnp.float32(-1.0)}, state0, {}, key)  # params change: same compiled program
     assert not out["success"].any() and (out["length"] == 6).all()
@@ -87,9 +91,10 @@ def test_rollout_stale_frames_fail_and_gain_is_an_argument():
     assert ro._compiled is compiled
 
 
-def test_rollout_skips_chunks_once_all_done_and_records_video():
+@pytest.mark.parametrize("obs_only", [False, True])
+def test_rollout_skips_chunks_once_all_done_and_records_video(obs_only):
     env = CounterEnv([2.5, 0.5], horizon=10)
-    ro = Rollout(env, chunk_policy(2), replan=2, video_worlds=1)
+    ro = Rollout(env, chunk_policy(2, obs_only=obs_only), replan=2, video_worlds=1)
     out = ro(ro.policy.params, env.reset(jax.random.PRNGKey(0)), {}, jax.random.PRNGKey(1))
     assert out["world_steps"] == 2 * 2  # one chunk, then every world is done
     assert len(out["policy_ms"]) == 1
@@ -174,6 +179,36 @@ def test_rollout_times_the_policy_on_the_cpu_backend_only(monkeypatch):
     with monkeypatch.context() as m:
         m.setattr(jax, "default_backend", lambda: "gpu")
         ro = Rollout(env, chunk_policy(2), replan=2)
+        assert Rollout(env, chunk_policy(2, obs_only=True), replan=2).time_policy  # synced, valid anywhere
     assert not ro.time_policy
     out = ro(ro.policy.params, env.reset(jax.random.PRNGKey(0)), {}, jax.random.PRNGKey(1))
     assert out["success"].all() and len(out["policy_ms"]) == 0
+
+
+
+def test_split_rollout_matches_the_single_program_and_shares_one_policy_compile():
+    """An obs-only policy: same outcomes, lengths and frames as the single program; the policy call compiles once
+    for two rollouts of the same shapes (two 'tasks'), and its latency is timed on any backend."""
+    from dem_jax.evaluation.policy_program import PolicyPrograms
+    programs = PolicyPrograms()
+    outs = {}
+    for obs_only in (False, True):
+        pol = chunk_policy(3, obs_only=obs_only)  # one policy, as evaluate() gives every task's rollout
+        for targets in ([2.5, 100.0, 0.5], [0.5, 3.5, 1.5]):
+            env = CounterEnv(targets, horizon=9)
+            ro = Rollout(env, pol, replan=2, video_worlds=2, programs=programs)
+            assert ro.split == obs_only
+            outs[obs_only, tuple(targets)] = out = ro(ro.policy.params, env.reset(jax.random.PRNGKey(0)), {},
+                                                     jax.random.PRNGKey(1))
+            assert len(out["policy_ms"]) == out["world_steps"] // (3 * 2)
+            if obs_only:
+                first = targets[0] == 2.5
+                assert (ro.policy_compile_s > 0) == first and ro.compile_s >= ro.policy_compile_s
+    for targets in ([2.5, 100.0, 0.5], [0.5, 3.5, 1.5]):
+        a, b = outs[False, tuple(targets)], outs[True, tuple(targets)]
+        for k in ("success", "length", "seed", "frames"):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert a["world_steps"] == b["world_steps"]
+    assert len(programs._entries) == 1  # both split rollouts used one compiled call
+    with pytest.raises(ValueError, match="not obs_only"):
+        programs.lower(chunk_policy(3), None, {}, {}, jax.random.PRNGKey(0))

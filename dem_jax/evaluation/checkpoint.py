@@ -136,7 +136,7 @@ def policy_from_config(config, norm_stats: Mapping, params: Any, name: str = "de
             return {k: cast_floating(v, dtype) if k in cast else v for k, v in p.items()}
     replan = int(m.get("replan_every", max(1, chunk // 2)))
     return PolicyFn(name, chunk, act, params, encode, needs_images=True,
-                    default_replan=min(max(replan, 1), chunk), prepare=prepare)
+                    default_replan=min(max(replan, 1), chunk), prepare=prepare, obs_only=True)
 
 
 class _Attr:

@@ -37,6 +37,9 @@ class PolicyFn:
       prepare: ``prepare(params) -> params`` applied once per evaluation before the params enter the compiled
         program (e.g. the cast to the compute dtype of :func:`dem_jax.evaluation.checkpoint.policy_from_config`),
         or None. ``act`` receives the prepared params.
+      obs_only: ``act`` reads nothing of the env state but ``env_state.obs``: the rollout then compiles the call
+        once as its own program, shared by every task of the same shapes, and drives the chunks from the host
+        (:mod:`dem_jax.evaluation.rollout`); False (privileged policies): the call is part of each task's program.
     """
     name: str
     chunk: int
@@ -46,6 +49,7 @@ class PolicyFn:
     needs_images: bool = True
     default_replan: int | None = None
     prepare: Callable[[Any], Any] | None = None
+    obs_only: bool = False
 
     def program_params(self, params: Any = None) -> Any:
         """What the compiled rollout receives: ``params`` (default :attr:`params`) through :attr:`prepare`."""
@@ -112,4 +116,4 @@ def from_policy(policy, name: str = "policy", replan: int | None = None) -> Poli
         return inference_weights.prepare(p, policy.config, policy.vision.module, policy.head), norms
 
     return PolicyFn(name, policy.config.chunk, act, (policy.params, policy.normalizers), encode,
-                    needs_images=True, default_replan=replan, prepare=prepare)
+                    needs_images=True, default_replan=replan, prepare=prepare, obs_only=True)

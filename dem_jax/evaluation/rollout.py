@@ -1,4 +1,4 @@
-"""One compiled closed-loop rollout: physics, cameras and policy for all N worlds in one ``lax.scan``.
+"""A compiled closed-loop rollout: physics, cameras and policy for all N worlds.
 
 ``Rollout(env, policy, replan, max_steps, video_worlds)`` compiles (ahead of time, once per
 (env, policy, shapes)) ``run(params, state0, lang, rng)``: an outer ``lax.scan`` over
@@ -8,14 +8,19 @@ env's ``done`` (success or the env horizon) or after ``max_steps`` control steps
 stepping (the batch shape is fixed) but their outcome is frozen at their first ``done``. Once every world
 is done the remaining chunks are skipped with ``lax.cond``.
 
+Obs-only policies (``PolicyFn.obs_only``, the DEM policies) are split: the policy call is one program shared
+by every task's rollout (``policy_program.PolicyPrograms``: the vision tower and head are compiled once per
+evaluation, not once per task), each task compiles only its chunk program (``replan`` control steps), and the
+host runs the chunks, one policy call and one chunk program each, with the same key chain and stopping rule.
+Privileged policies (expert, random, zero) read the env state, so their call stays inside the single program.
+
 Rendering: image-reading policies get frames rendered on the last step of each chunk (the only frames
 they see); with ``video_worlds > 0`` every step is rendered and the first ``video_worlds`` worlds' frames
-are returned. Policy latency inside the loop is measured with ordered host callbacks around the policy
-call (``time_policy=True``), on the CPU backend only: on a GPU the callbacks' timestamps did not bracket the
-device work (NVIDIA H200, 2026-12-20: a 0.40 ms median for the full-size DEM on 100 worlds, whose vision
-tower alone is ~7 TFLOP, >= 7 ms at that card's bf16 peak), so there they are left out and
-``policy_ms`` is empty (time the call with ``python -m dem_jax.bench latency --batch N``). Call c draws its
-noise key by ``rng, key = split(rng)`` (c + 1 times from the rollout's ``rng``), the key chain of
+are returned. Policy latency (``time_policy=True``): split policies, the synced time of each call; in the
+single program, ordered host callbacks around the call, on the CPU backend only (on a GPU their timestamps did
+not bracket the device work: NVIDIA H200, 2026-12-20, a 0.40 ms median for the full-size DEM on 100 worlds,
+whose vision tower alone is ~7 TFLOP, >= 7 ms at that card's bf16 peak; there ``policy_ms`` is empty). Call c
+draws its noise key by ``rng, key = split(rng)`` (c + 1 times from the rollout's ``rng``), the key chain of
 ``envs.expert_eval``.
 """
 from __future__ import annotations
@@ -30,6 +35,7 @@ import numpy as np
 from jax.experimental import io_callback
 
 from dem_jax.evaluation.policies import PolicyFn
+from dem_jax.evaluation.policy_program import PolicyPrograms
 
 
 class _Clock:
@@ -65,11 +71,14 @@ class Rollout:
       replan: actions executed per policy call (validated against the chunk; H = 1 -> 1).
       max_steps: control steps per episode (default and maximum: ``env.horizon``).
       video_worlds: number of leading worlds whose frames are returned (0: none).
-      time_policy: measure policy-call latency with host callbacks (CPU backend only; elsewhere ignored).
+      time_policy: measure policy-call latency: obs-only policies by syncing around each call (any backend),
+        the others with host callbacks (CPU backend only; elsewhere ignored).
+      programs: where an obs-only policy's compiled call is kept and shared (``EvalCache`` passes one for all
+        its rollouts); default: this rollout's own.
     """
 
     def __init__(self, env, policy: PolicyFn, replan: int | None = None, max_steps: int | None = None,
-                 video_worlds: int = 0, time_policy: bool = True):
+                 video_worlds: int = 0, time_policy: bool = True, programs: PolicyPrograms | None = None):
         horizon = int(env.horizon)
         self.max_steps = horizon if max_steps is None else int(max_steps)
         if not 1 <= self.max_steps <= horizon:
@@ -84,9 +93,14 @@ class Rollout:
         self.replan = policy.replan_steps(replan)
         self.num_chunks = math.ceil(self.max_steps / self.replan)
         self.video_worlds = int(video_worlds)
-        self.time_policy = bool(time_policy) and jax.default_backend() == "cpu"
+        # obs-only policies: the call is its own program (shared), the chunks are driven from the host
+        self.split = bool(policy.obs_only)
+        self.programs = programs if programs is not None else PolicyPrograms()
+        self.time_policy = bool(time_policy) and (self.split or jax.default_backend() == "cpu")
         self.clock = _Clock()
-        self._jit = jax.jit(self._run)
+        self._jit = jax.jit(self._env_chunk) if self.split else jax.jit(self._run)
+        self._policy_compiled = None
+        self.policy_compile_s = 0.0  # of compile_s: the shared policy call's compile (the first rollout to need it)
         self._compiled = None
         self._lowered = None
         self.compile_s = 0.0
@@ -118,8 +132,11 @@ class Rollout:
         return carry, frame
 
     def _chunk(self, params, lang, carry, key):
-        acts = self._call_policy(params, carry[0], lang, key)[:, :self.replan]
-        acts = jnp.swapaxes(acts, 0, 1).astype(jnp.float32)  # [replan, N, 12]
+        return self._env_chunk(carry, self._call_policy(params, carry[0], lang, key))
+
+    def _env_chunk(self, carry, acts):
+        """Execute the first ``replan`` actions of a chunk [N, H, 12]: (carry, frames or None)."""
+        acts = jnp.swapaxes(acts[:, :self.replan], 0, 1).astype(jnp.float32)  # [replan, N, 12]
         if self.video_worlds or not self.policy.needs_images:
             render = bool(self.video_worlds)
             return jax.lax.scan(lambda c, a: self._env_step(c, a, render), carry, acts)
@@ -164,21 +181,35 @@ class Rollout:
         return out
 
     # ------------------------------------------------------------------ host API
+    def _carry0(self, state0):
+        n = self.env.num_worlds
+        return (state0, jnp.zeros((n,), bool), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), jnp.int32(0))
+
     def lower(self, params, state0, lang, rng) -> None:
         """Trace and lower for these argument shapes (Python work; call it on the main thread). A later
         :meth:`compile` then only runs the XLA compiler, which may happen on another thread."""
-        if self._compiled is None and self._lowered is None:
+        if self._compiled is not None or self._lowered is not None:
+            return
+        if self.split:  # the shared policy call (lowered once for all rollouts), then this task's chunk program
+            acts = self.programs.lower(self.policy, params, state0.obs, lang, rng)
+            self._lowered = self._jit.lower(self._carry0(state0), acts)
+        else:
             self._lowered = self._jit.lower(params, state0, lang, rng)
 
     def compile(self, params, state0, lang, rng) -> float:
         """AOT-compile for these argument shapes (once); returns the compile time (s) (the XLA
-        compile only, when :meth:`lower` ran first)."""
+        compile only, when :meth:`lower` ran first; with a shared policy call, its compile counts for the
+        first rollout that needs it)."""
         if self._compiled is None:
             t0 = time.perf_counter()
-            lowered = self._lowered if self._lowered is not None else self._jit.lower(params, state0, lang, rng)
-            self._compiled = lowered.compile()
+            self.lower(params, state0, lang, rng)
+            self._compiled = self._lowered.compile()
             self._lowered = None
+            policy_s = 0.0
+            if self.split:
+                self._policy_compiled, policy_s = self.programs.compile(self.policy, params, state0.obs, lang, rng)
             self.compile_s = time.perf_counter() - t0
+            self.policy_compile_s = policy_s
         return self.compile_s
 
     def __call__(self, params, state0, lang: dict, rng) -> dict[str, Any]:
@@ -187,6 +218,8 @@ class Rollout:
         [T+1, k, 2, S, S, 3] (with videos), plus ``policy_ms`` (latencies of the policy calls, ms),
         ``wall_s`` (execution, compile excluded) and ``world_steps`` (N x executed control steps)."""
         self.compile(params, state0, lang, rng)
+        if self.split:
+            return self._call_split(params, state0, lang, rng)
         self.clock.reset()
         t0 = time.perf_counter()
         out = jax.block_until_ready(self._compiled(params, state0, lang, rng))
@@ -195,6 +228,38 @@ class Rollout:
         executed = int(out.pop("executed_chunks"))
         out = {k: np.asarray(v) for k, v in out.items()}
         out["policy_ms"] = self.clock.latencies_ms()
+        out["wall_s"] = wall
+        out["world_steps"] = self.env.num_worlds * executed * self.replan
+        return out
+
+    def _call_split(self, params, state0, lang, rng) -> dict[str, Any]:
+        """The host-driven loop of an obs-only policy: per chunk one policy call and one chunk program, the
+        same key chain and stopping rule as the single program (no chunk once every world is done)."""
+        carry, lat, frames, executed = self._carry0(state0), [], [], 0
+        t0 = time.perf_counter()
+        for _ in range(self.num_chunks):
+            rng, key = jax.random.split(rng)
+            if bool(jnp.all(carry[1])):  # (a host sync per chunk; the previous chunk has finished)
+                break
+            t1 = time.perf_counter()
+            acts = self._policy_compiled(params, carry[0].obs, lang, key)
+            if self.time_policy:
+                acts = jax.block_until_ready(acts)
+                lat.append(1e3 * (time.perf_counter() - t1))
+            carry, fr = self._compiled(carry, acts)
+            executed += 1
+            if self.video_worlds:
+                frames.append(fr)
+        state, done, succ, length, _ = jax.block_until_ready(carry)
+        wall = time.perf_counter() - t0
+        out = {"success": np.asarray(succ), "length": np.where(np.asarray(done), np.asarray(length), self.max_steps),
+               "seed": np.asarray(state0.info["seed"])}
+        if self.video_worlds:
+            img = np.asarray(state0.obs["images"][:self.video_worlds])
+            shape = (self.replan,) + img.shape
+            frames = [np.asarray(f) for f in frames] + [np.zeros(shape, img.dtype)] * (self.num_chunks - executed)
+            out["frames"] = np.concatenate([img[None]] + frames, axis=0)
+        out["policy_ms"] = np.asarray(lat, np.float64)
         out["wall_s"] = wall
         out["world_steps"] = self.env.num_worlds * executed * self.replan
         return out

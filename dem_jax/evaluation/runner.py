@@ -30,6 +30,7 @@ import numpy as np
 from dem_jax.argtypes import task_names
 from dem_jax.evaluation import report
 from dem_jax.evaluation.policies import REFERENCE_POLICIES, PolicyFn, reference_policy
+from dem_jax.evaluation.policy_program import PolicyPrograms
 from dem_jax.evaluation.rollout import Rollout
 from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET
 
@@ -41,6 +42,7 @@ class EvalCache:
         self.envs: dict[tuple, Any] = {}
         self.rollouts: dict[tuple, Rollout] = {}
         self._policies: dict[tuple, PolicyFn] = {}
+        self.policy_programs = PolicyPrograms()  # obs-only policies' compiled calls, shared by the rollouts
 
     def env(self, task: str, num_worlds: int, resolution: int, seed_offset: int, render: bool):
         """The cached env; a render-free request reuses a rendering env of the same key if one exists."""
@@ -64,7 +66,7 @@ class EvalCache:
     def rollout(self, env_key: tuple, env, policy: PolicyFn, **options) -> Rollout:
         key = env_key + (id(policy), tuple(sorted(options.items())))
         if key not in self.rollouts:
-            self.rollouts[key] = Rollout(env, policy, **options)
+            self.rollouts[key] = Rollout(env, policy, programs=self.policy_programs, **options)
         return self.rollouts[key]
 
 
@@ -125,9 +127,9 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       progress: a tqdm bar (stderr) over all episodes, updated per batch, naming the task and whether it is
         compiling or rolling out; ``log`` lines are then written above it.
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
-    stderr, mean_length, policy_ms_median/mean, compile_s, wall_s, steps_per_s, per-episode seeds,
-    instructions, success, length, its videos), ``categories``, ``average``, ``totals`` (``done`` tasks'
-    times included, except in ``elapsed_s``), ``videos``.
+    stderr, mean_length, policy_ms_median/mean, compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
+    per-episode seeds, instructions, success, length, its videos), ``categories``, ``average``, ``totals``
+    (``done`` tasks' times included, except in ``elapsed_s``), ``videos``.
     """
     import envs
     if isinstance(policy, str) and policy not in REFERENCE_POLICIES:
@@ -230,6 +232,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
             per_task[task] = _task_entry(task, succ, length, seeds, texts, slots, lat, compile_s, wall, steps, n,
                                          batches, ro.replan)
             per_task[task]["videos"] = task_videos
+            # of compile_s: the shared policy call's compile (split loop, the first task that needs it)
+            per_task[task]["policy_compile_s"] = float(getattr(ro, "policy_compile_s", 0.0))
             _log_entry(log, label, task, per_task[task])
             if on_task is not None:
                 on_task(task, per_task[task])
