@@ -126,7 +126,8 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     # 8-step program twice in an empty XLA cache (Warp's kernels built): the first compile_s is a cold XLA
     # compile, the second a cache load; then every task, one program each, saved per task in /root/ev/tasks
     # (OpenDrawer kept; --compile-workers 8 finished no task in 545 s in run G: one at a time first,
-    # EVAL_WORKERS=2 to try the overlap)
+    # EVAL_WORKERS=2 to try the overlap). Since run G the DEM policy's call is one shared program (the split
+    # loop): the first task's compile_s includes it (its policy_compile_s), the others' do not
     run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
     cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
     for k in cold warm; do
