@@ -121,10 +121,10 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     args="$args --out /root/ev"
     # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. Run G
     # (2026-12-20): OpenDrawer alone did not finish in 240 s on a fresh machine, then did in 142 s (compile 31.5 s,
-    # rollout 24.8 s) once Warp's render kernels were built and the XLA cache held entries of killed runs, so
-    # 31.5 s is a cold compile or a cache load. First OpenDrawer alone (fresh machine: both builds); then its
-    # 8-step program twice in an empty XLA cache (Warp's kernels built): the first compile_s is a cold XLA
-    # compile, the second a cache load; then every task, one program each, saved per task in /root/ev/tasks
+    # rollout 24.8 s; a real compile: its host callbacks kept it out of the persistent cache). First OpenDrawer
+    # alone (a fresh machine's first-use builds); then its 8-step program twice in an empty XLA cache (the split
+    # loop has no callbacks): the first compile_s a cold XLA compile, the second a cache load; then every task,
+    # one program each, saved per task in /root/ev/tasks
     # (OpenDrawer kept; --compile-workers 8 finished no task in 545 s in run G: one at a time first,
     # EVAL_WORKERS=2 to try the overlap). Since run G the DEM policy's call is one shared program (the split
     # loop): the first task's compile_s includes it (its policy_compile_s), the others' do not
