@@ -95,7 +95,7 @@ class Rollout:
         self.video_worlds = int(video_worlds)
         # obs-only policies: the call is its own program (shared), the chunks are driven from the host
         self.split = bool(policy.obs_only)
-        self.programs = programs if programs is not None else PolicyPrograms()
+        self.programs = (programs if programs is not None else PolicyPrograms()) if self.split else None
         self.time_policy = bool(time_policy) and (self.split or jax.default_backend() == "cpu")
         self.clock = _Clock()
         self._jit = jax.jit(self._env_chunk) if self.split else jax.jit(self._run)
@@ -148,9 +148,7 @@ class Rollout:
         return carry, frames
 
     def _run(self, params, state0, lang, rng):
-        n = self.env.num_worlds
-        zeros_i = jnp.zeros((n,), jnp.int32)
-        carry0 = (state0, jnp.zeros((n,), bool), jnp.zeros((n,), bool), zeros_i, jnp.int32(0))
+        carry0 = self._carry0(state0)
         if self.video_worlds:
             img = state0.obs["images"][:self.video_worlds]
             frame_shape = jax.ShapeDtypeStruct((self.replan,) + img.shape, img.dtype)
@@ -172,18 +170,31 @@ class Rollout:
 
         (carry, executed, _), frames = jax.lax.scan(body, (carry0, jnp.int32(0), rng), None,
                                                     length=self.num_chunks)
-        state, done, succ, length, _ = carry
-        out = {"success": succ, "length": jnp.where(done, length, self.max_steps),
-               "seed": state0.info["seed"], "executed_chunks": executed}
+        out = dict(self._outcome(carry, state0), executed_chunks=executed)
         if self.video_worlds:
             frames = frames.reshape((-1,) + frames.shape[2:])  # [num_chunks * replan, k, 2, S, S, 3]
             out["frames"] = jnp.concatenate([img[None], frames], axis=0)
         return out
 
-    # ------------------------------------------------------------------ host API
     def _carry0(self, state0):
+        """The loop's carry at the start: (state, done, success, length, step)."""
         n = self.env.num_worlds
         return (state0, jnp.zeros((n,), bool), jnp.zeros((n,), bool), jnp.zeros((n,), jnp.int32), jnp.int32(0))
+
+    def _outcome(self, carry, state0) -> dict:
+        """success [N], length [N] (``max_steps`` for a world never done), seed [N] from the final carry."""
+        _, done, succ, length, _ = carry
+        return {"success": succ, "length": jnp.where(done, length, self.max_steps), "seed": state0.info["seed"]}
+
+    def _finish(self, out: dict, latencies_ms, wall: float, executed: int) -> dict:
+        """Host numpy arrays of ``out`` plus policy_ms, wall_s and world_steps (N x executed control steps)."""
+        out = {k: np.asarray(v) for k, v in out.items()}
+        out["policy_ms"] = np.asarray(latencies_ms, np.float64)
+        out["wall_s"] = wall
+        out["world_steps"] = self.env.num_worlds * executed * self.replan
+        return out
+
+    # ------------------------------------------------------------------ host API
 
     def lower(self, params, state0, lang, rng) -> None:
         """Trace and lower for these argument shapes (Python work; call it on the main thread). A later
@@ -226,11 +237,7 @@ class Rollout:
         wall = time.perf_counter() - t0
         out = jax.device_get(out)
         executed = int(out.pop("executed_chunks"))
-        out = {k: np.asarray(v) for k, v in out.items()}
-        out["policy_ms"] = self.clock.latencies_ms()
-        out["wall_s"] = wall
-        out["world_steps"] = self.env.num_worlds * executed * self.replan
-        return out
+        return self._finish(out, self.clock.latencies_ms(), wall, executed)
 
     def _call_split(self, params, state0, lang, rng) -> dict[str, Any]:
         """The host-driven loop of an obs-only policy: per chunk one policy call and one chunk program, the
@@ -250,16 +257,12 @@ class Rollout:
             executed += 1
             if self.video_worlds:
                 frames.append(fr)
-        state, done, succ, length, _ = jax.block_until_ready(carry)
+        carry = jax.block_until_ready(carry)
         wall = time.perf_counter() - t0
-        out = {"success": np.asarray(succ), "length": np.where(np.asarray(done), np.asarray(length), self.max_steps),
-               "seed": np.asarray(state0.info["seed"])}
+        out = self._outcome(carry, state0)
         if self.video_worlds:
             img = np.asarray(state0.obs["images"][:self.video_worlds])
             shape = (self.replan,) + img.shape
             frames = [np.asarray(f) for f in frames] + [np.zeros(shape, img.dtype)] * (self.num_chunks - executed)
             out["frames"] = np.concatenate([img[None]] + frames, axis=0)
-        out["policy_ms"] = np.asarray(lat, np.float64)
-        out["wall_s"] = wall
-        out["world_steps"] = self.env.num_worlds * executed * self.replan
-        return out
+        return self._finish(out, lat, wall, executed)
