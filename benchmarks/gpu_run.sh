@@ -130,6 +130,7 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     # loop): the first task's compile_s includes it (its policy_compile_s), the others' do not
     run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
     cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
+    rm -rf /root/xla_split  # empty at the cold run (a re-run of this step would find it filled)
     for k in cold warm; do
       DEM_JAX_CACHE=/root/xla_split run timeout 300 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} \
         --max-steps 8 --out /root/ev_$k
