@@ -122,27 +122,28 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. Run G
     # (2026-12-20): OpenDrawer alone did not finish in 240 s on a fresh machine, then did in 142 s (compile 31.5 s,
     # rollout 24.8 s; a real compile: its host callbacks kept it out of the persistent cache). First OpenDrawer
-    # alone (a fresh machine's first-use builds); then its 8-step program twice in an empty XLA cache (the split
-    # loop has no callbacks): the first compile_s a cold XLA compile, the second a cache load; then every task,
-    # one program each, saved per task in /root/ev/tasks
+    # alone (a fresh machine's first-use builds); then every task, one program each, saved per task in /root/ev/tasks;
+    # then OpenDrawer's 8-step program twice in an empty XLA cache (the split loop has no callbacks): the first
+    # compile_s a cold XLA compile, the second a cache load
     # (OpenDrawer kept; --compile-workers 8 finished no task in 545 s in run G: one at a time first,
     # EVAL_WORKERS=2 to try the overlap). Since run G the DEM policy's call is one shared program (the split
     # loop): the first task's compile_s includes it (its policy_compile_s), the others' do not
     run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
     cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
-    rm -rf /root/xla_split  # empty at the cold run (a re-run of this step would find it filled)
-    for k in cold warm; do
-      DEM_JAX_CACHE=/root/xla_split run timeout 300 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} \
-        --max-steps 8 --out /root/ev_$k
-      cp /root/ev_$k/results.json "$OUT/eval_8steps_${k}_results.json" 2>/dev/null
-    done
     # EVAL_ONE_PROGRAM=1: all tasks in one program instead (1600 worlds; run G's 100-world rollout ran at about the
     # per-step time of run C's 1024-world bench, so more worlds per program is the throughput lever; run E's
     # attempt included the fresh machine's kernel build)
     more="--compile-workers ${EVAL_WORKERS:-1}"
     [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
     run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args $more
-    cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null ;;
+    cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null
+    # last (the all-task run comes first since 2026-12-20 07:30: it is the one the goal needs)
+    rm -rf /root/xla_split  # empty at the cold run (a re-run of this step would find it filled)
+    for k in cold warm; do
+      DEM_JAX_CACHE=/root/xla_split run timeout 300 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} \
+        --max-steps 8 --out /root/ev_$k
+      cp /root/ev_$k/results.json "$OUT/eval_8steps_${k}_results.json" 2>/dev/null
+    done ;;
   sim)
     t=${SIM_TIMEOUT:-250}  # seconds per run
     run timeout $t python -m envs.bench --worlds 1024 --resolution 256 --steps 16 --impl jax
