@@ -5,8 +5,8 @@
     python evaluate.py --policy expert|random|zero --tasks OpenDrawer --episodes 16 --resolution 64
     python evaluate.py --random-init dem.py:synthetic --set model.language_checkpoint=random   # timing only
 
-Every task's episodes run as batched rollouts inside one compiled ``lax.scan`` (physics, both cameras and
-the policy); instructions are held-out evaluation paraphrases; layouts come from the evaluation seed range
+Every task's episodes run as batched rollouts of compiled programs (physics, both cameras, the policy; with
+several tasks, one env of all of them compiled once, unless --program-per-task); instructions are held-out evaluation paraphrases; layouts come from the evaluation seed range
 (disjoint from the demonstrations'). Writes ``results.json`` / ``results.md`` and MP4s of the first
 ``--videos`` episodes per task into ``--out``, and each task's results as soon as it is done into
 ``<out>/tasks/<Task>.json``: a re-run into the same ``--out`` with the same policy (params hash) and settings
@@ -39,9 +39,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="config override for --random-init (repeatable), e.g. model.language_checkpoint=random")
     p.add_argument("--step", type=int_at_least(0), default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--tasks", default="all", help="'all' (implemented tasks) or comma-separated names")
+    p.add_argument("--program-per-task", action="store_true",
+                   help="an env and compiled programs per task (default with several tasks: one env of all of "
+                        "them, compiled once, each task's worlds reset on it)")
     p.add_argument("--compile-workers", type=int_at_least(1), default=1,
-                   help="XLA compiles run at once (> 1: every task's program is lowered first and compiled in "
-                        "threads while earlier tasks roll out; same results)")
+                   help="with --program-per-task, XLA compiles run at once (> 1: the next tasks' programs are "
+                        "lowered and compiled in threads while earlier tasks roll out; same results)")
     p.add_argument("--one-program", action="store_true",
                    help="every task in one mixed batch and one compiled program (--num-envs worlds per task; "
                         "one compile instead of one per task; the per-task runs' layouts and instructions)")
@@ -144,6 +147,7 @@ def main(argv=None) -> int:
                           seed=args.seed, seed_offset=seed_offset, video_dir=out / "videos" if args.videos else None,
                           video_episodes=args.videos, time_policy=not args.no_time_policy,
                           compile_workers=args.compile_workers, one_program=args.one_program, done=done,
+                          shared_programs=not args.program_per_task,
                           on_task=lambda task, entry: save_task(out, task, entry, settings), progress=True)
     except ValueError as e:
         sys.exit(f"evaluate.py: {e}")

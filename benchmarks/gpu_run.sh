@@ -36,7 +36,7 @@ mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
 run() {  # Warp's "Module ... (compiled)" lines stay: they show a kernel build (the first use on a machine)
   say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module .*(cached)" \
-    | tee -a "$OUT/log.txt"; }
+    | tee -a "$OUT/log.txt"; return "${PIPESTATUS[0]}"; }
 step=$1; group=$2
 bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, outputs in /root/work/NAME
   mkdir -p /root/work/"$1"; say "background $1: gpu_run.sh $2"
@@ -133,9 +133,15 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     # EVAL_ONE_PROGRAM=1: all tasks in one program instead (1600 worlds; run G's 100-world rollout ran at about the
     # per-step time of run C's 1024-world bench, so more worlds per program is the throughput lever; run E's
     # attempt included the fresh machine's kernel build)
-    more="--compile-workers ${EVAL_WORKERS:-1}"
+    # Since 2026-12-20 07:40 the tasks share one env and its programs (one compile for all; EVAL_PER_TASK=1: a
+    # program per task, EVAL_WORKERS compiles at once); if that form fails (not a timeout), the per-task form
+    more=""
+    [ -n "$EVAL_PER_TASK" ] && more="--program-per-task --compile-workers ${EVAL_WORKERS:-1}"
     [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
-    run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args $more
+    t0=$SECONDS
+    run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args $more; rc=$?
+    [ -z "$more" ] && [ $rc != 0 ] && [ $rc != 124 ] && [ $rc != 137 ] && \
+      run timeout $((${EVAL_TIMEOUT:-$((580 - t0))} - SECONDS + t0)) python evaluate.py $args --program-per-task
     cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null
     # last (the all-task run comes first since 2026-12-20 07:30: it is the one the goal needs)
     rm -rf /root/xla_split  # empty at the cold run (a re-run of this step would find it filled)

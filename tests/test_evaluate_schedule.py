@@ -1,5 +1,6 @@
-"""evaluate(compile_workers=W): the order in which tasks are lowered, compiled and rolled out (with a cache whose
-envs and rollouts only record what the runner asks of them, so no MJX program is built)."""
+"""evaluate(compile_workers=W) with a program per task: the order in which tasks are lowered, compiled and rolled
+out; evaluate(shared_programs=True): one env and one compile for all tasks, each reset on the task at hand (with a
+cache whose envs and rollouts only record what the runner asks of them, so no MJX program is built)."""
 import threading
 from types import SimpleNamespace
 
@@ -13,10 +14,11 @@ TASKS = ["TurnOnMicrowave", "CloseFridge", "TurnOnElectricKettle", "OpenStandMix
 
 
 class _Rollout:
-    replan = 1
+    replan, policy_compile_s = 1, 0.125
 
     def __init__(self, task, n, events, lock):
         self.task, self.n, self.events, self.lock = task, n, events, lock
+        self.compiled = False
 
     def _log(self, what):
         with self.lock:
@@ -26,7 +28,9 @@ class _Rollout:
         self._log("lower")
 
     def compile(self, *args):
-        self._log("compile")
+        if not self.compiled:
+            self._log("compile")
+        self.compiled = True
         return 0.25
 
     def __call__(self, *args):
@@ -43,8 +47,17 @@ class _Cache:
         self.events, self.lock, self.rollouts = [], threading.Lock(), {}
 
     def env(self, task, num_worlds, resolution, seed_offset, render):
-        text = envs.TASKS[task]().instruction(0)
-        return SimpleNamespace(reset=lambda key: key, instruction=lambda state: [text] * num_worlds)
+        """One task's env, or (a tuple of names) the env they share: reset(key, task_ids) on a task of it."""
+        group = task if isinstance(task, tuple) else (task,)
+        self.events.append(("env", task))
+
+        def reset(key, task_ids=None):
+            tid = 0 if task_ids is None else int(task_ids[0])
+            assert task_ids is None or np.asarray(task_ids).tolist() == [tid] * num_worlds
+            self.events.append(("reset", group[tid]))
+            return group[tid]
+
+        return SimpleNamespace(reset=reset, instruction=lambda state: [envs.TASKS[state]().instruction(0)] * num_worlds)
 
     def policy(self, policy, env_key, env):
         return SimpleNamespace(params=None, encode=None)
@@ -58,9 +71,11 @@ class _Cache:
 def test_tasks_roll_out_after_a_window_of_lowerings(workers):
     cache, saved = _Cache(), []
     res = runner.evaluate("zero", tasks=TASKS, episodes=2, num_envs=2, resolution=16, cache=cache, log=None,
-                          compile_workers=workers, on_task=lambda t, e: saved.append((t, len(cache.events))))
-    ev = cache.events
+                          compile_workers=workers, on_task=lambda t, e: saved.append((t, len(cache.events))),
+                          shared_programs=False)
+    ev = [e for e in cache.events if e[0] in ("lower", "compile", "run")]
     assert [t for t, _ in saved] == TASKS and list(res["tasks"]) == TASKS
+    assert not res["config"]["shared_programs"] and [e for e in cache.events if e[0] == "env"][0] == ("env", TASKS[0])
     runs = [t for what, t in ev if what == "run"]
     assert runs == TASKS and all(res["tasks"][t]["compile_s"] == 0.25 for t in TASKS)
     for t in TASKS:  # each task lowered (when threaded) and compiled once, before its rollout
@@ -75,4 +90,25 @@ def test_tasks_roll_out_after_a_window_of_lowerings(workers):
         for i, t in enumerate(TASKS):
             lowered = [u for what, u in ev[:ev.index(("run", t))] if what == "lower"]
             assert lowered == TASKS[:min(i + workers, len(TASKS))], (t, lowered)
-        assert saved[0][1] < ev.index(("lower", TASKS[-1]))
+        assert saved[0][1] < cache.events.index(("lower", TASKS[-1]))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_shared_programs_compile_once_for_all_tasks(workers):
+    cache, saved = _Cache(), []
+    res = runner.evaluate("zero", tasks=TASKS, episodes=4, num_envs=2, resolution=16, cache=cache, log=None,
+                          compile_workers=workers, on_task=lambda t, e: saved.append(t))
+    ev = cache.events
+    group = tuple(TASKS)
+    assert res["config"]["shared_programs"] and saved == TASKS and list(res["tasks"]) == TASKS
+    assert {e for e in ev if e[0] == "env"} == {("env", group)}  # one env of all tasks (the cache keeps it)
+    assert len(cache.rollouts) == 1 and ev.count(("compile", group)) == 1 and ("lower", group) not in ev
+    # every batch reset with all its worlds on the task at hand (the fake env checks the ids), in task order
+    assert [t for what, t in ev if what == "reset"] == [t for t in TASKS for _ in range(2)]
+    assert [t for what, t in ev if what == "run"] == [group] * 8
+    # the one compile is the first task's; the others compiled nothing
+    assert [res["tasks"][t]["compile_s"] for t in TASKS] == [0.25, 0.0, 0.0, 0.0]
+    assert [res["tasks"][t]["policy_compile_s"] for t in TASKS] == [0.125, 0.0, 0.0, 0.0]
+    # a single task keeps its own env
+    one = runner.evaluate("zero", tasks=TASKS[:1], episodes=2, num_envs=2, resolution=16, cache=_Cache(), log=None)
+    assert not one["config"]["shared_programs"]

@@ -196,6 +196,11 @@ class Rollout:
 
     # ------------------------------------------------------------------ host API
 
+    @property
+    def compiled(self) -> bool:
+        """Whether :meth:`compile` has run (a later call compiles nothing and returns the same seconds)."""
+        return self._compiled is not None
+
     def lower(self, params, state0, lang, rng) -> None:
         """Trace and lower for these argument shapes (Python work; call it on the main thread). A later
         :meth:`compile` then only runs the XLA compiler, which may happen on another thread."""

@@ -14,6 +14,13 @@ kitchen model is shared, each world runs its own task's init / success / horizon
 Every episode has the layout seed, kitchen layout, object placement and instruction of the same episode
 of the per-task runs (only the policy / expert noise differs: it is drawn for ``T x N`` worlds); per-task
 wall / compile times are the shared program's divided by ``T``.
+
+Several tasks one at a time (the default form) share their programs too: one env of all the evaluated tasks
+(``envs.make(list_of_tasks)``) with ``N`` worlds, reset with every world on the task at hand, so the reset, the
+rollout's programs and the policy call are compiled once for all tasks (the first task's ``compile_s`` holds
+them, the others' are 0) instead of once per task (``shared_programs=False``: one MJX env and program per task).
+On a 2-core CPU (2 worlds, 32^2) the 16-task env's reset compiled in 26 + 78 s (lower + XLA) against OpenDrawer's
+20 + 50 s alone, and its step in 18 + 53 s against 19 + 61 s.
 """
 from __future__ import annotations
 
@@ -104,7 +111,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
              time_policy: bool = True, cache: EvalCache | None = None,
              log: Callable[[str], None] | None = print, compile_workers: int = 1,
              one_program: bool = False, done: Mapping[str, dict] | None = None,
-             on_task: Callable[[str, dict], None] | None = None, progress: bool = False) -> dict:
+             on_task: Callable[[str, dict], None] | None = None, progress: bool = False,
+             shared_programs: bool = True) -> dict:
     """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
 
     Args:
@@ -115,11 +123,12 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       seed / seed_offset: PRNG seed of resets (batch b: ``PRNGKey(seed + 2b)``), policy noise
         (``PRNGKey(seed + 2b + 1)``) and instructions / the layout seed range (default: evaluation).
       video_dir, video_episodes: write MP4s of the first ``video_episodes`` episodes of every task.
-      compile_workers: > 1: before task i rolls out, tasks i .. i + compile_workers - 1 are lowered (on this
-        thread) and their XLA compiles run in up to this many threads while earlier tasks roll out (each
-        task's program is compiled separately: one MJX model per task), so the first results (and
-        ``on_task`` saves) come after ``compile_workers`` lowerings, not after all; the results are the same
-        as with 1.
+      compile_workers: with ``shared_programs=False``, > 1: before task i rolls out, tasks i .. i +
+        compile_workers - 1 are lowered (on this thread) and their XLA compiles run in up to this many threads
+        while earlier tasks roll out, so the first results (and ``on_task`` saves) come after
+        ``compile_workers`` lowerings, not after all; the results are the same as with 1.
+      shared_programs: several tasks one at a time through one env of all of them, so one compile serves every
+        task (module docstring); False: an env and programs per task (the form ``compile_workers`` overlaps).
       one_program: all tasks in one mixed batch and one compiled program (module docstring).
       done: entries of tasks already evaluated with these settings (``evaluate.py``'s partial results):
         those tasks are not run again and their entries are used as they are.
@@ -164,8 +173,10 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 on_task(task, per_task[task])
         todo = []
 
+    group = tuple(names) if shared_programs and len(todo) > 1 else None  # the env all tasks share, if any
+
     def setup(task):
-        env_key = (task, n, resolution, seed_offset, render)
+        env_key = (group or task, n, resolution, seed_offset, render)
         env = cache.env(*env_key)
         pol = cache.policy(policy, env_key, env)
         ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video,
@@ -176,14 +187,15 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         # Batch b: reset key PRNGKey(seed + 2b), rollout key PRNGKey(seed + 2b + 1). Batch 0 thus has the
         # layouts and expert noise of `python -m envs.expert_eval --seed <seed>` (same world count,
         # --seed-offset 0).
-        state0 = env.reset(jax.random.PRNGKey(seed + 2 * b))
+        key = jax.random.PRNGKey(seed + 2 * b)
+        state0 = env.reset(key, jnp.full((n,), group.index(task), jnp.int32)) if group else env.reset(key)
         templated = env.instruction(state0)
         instr = eval_instructions(task, templated, seed, b)
         lang = pol.encode(instr) if pol.encode is not None else {}
         return state0, (instr, instruction_slots(task, templated)), lang, jax.random.PRNGKey(seed + 2 * b + 1)
 
     pending, first = {}, {}  # task -> future of its compile / its batch-0 inputs (compile_workers > 1)
-    pool, ahead = None, compile_workers if compile_workers > 1 and len(todo) > 1 else 0
+    pool, ahead = None, compile_workers if compile_workers > 1 and len(todo) > 1 and not group else 0
     lowered = 0  # todo[:lowered] are lowered, their compiles submitted to the pool
 
     def lower_ahead(upto: int) -> None:  # trace + lower here (Python), XLA compiles in the pool
@@ -214,7 +226,9 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                     batch_inputs(env, pol, task, b)
                 if b == 0:
                     bar.phase(task, "compiling")
+                    fresh = task in pending or not ro.compiled  # shared programs: 0 s after the first task
                     compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
+                    compile_s, policy_s = (compile_s, ro.policy_compile_s) if fresh else (0.0, 0.0)
                 bar.phase(task, f"batch {b + 1}/{batches}")
                 out = ro(p, state0, lang, k_roll)
                 keep = min(n, episodes - b * n)
@@ -233,7 +247,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                                          batches, ro.replan)
             per_task[task]["videos"] = task_videos
             # of compile_s: the shared policy call's compile (split loop, the first task that needs it)
-            per_task[task]["policy_compile_s"] = float(getattr(ro, "policy_compile_s", 0.0))
+            per_task[task]["policy_compile_s"] = float(policy_s)
             _log_entry(log, label, task, per_task[task])
             if on_task is not None:
                 on_task(task, per_task[task])
@@ -251,7 +265,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
               "elapsed_s": time.perf_counter() - t_all}
     config = {"episodes": episodes, "num_envs": n, "resolution": resolution,
               "replan": next(iter(per_task.values()))["replan"], "max_steps": max_steps, "seed": seed,
-              "seed_offset": seed_offset, "one_program": bool(one_program), "kitchen": kitchen_fingerprint()}
+              "seed_offset": seed_offset, "one_program": bool(one_program),
+              "shared_programs": group is not None, "kitchen": kitchen_fingerprint()}
     return {"policy": label, "config": config, "tasks": per_task, **summary, "totals": totals,
             "videos": videos}
 
