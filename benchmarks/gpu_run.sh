@@ -128,8 +128,10 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     # (OpenDrawer kept; --compile-workers 8 finished no task in 545 s in run G: one at a time first,
     # EVAL_WORKERS=2 to try the overlap). Since run G the DEM policy's call is one shared program (the split
     # loop): the first task's compile_s includes it (its policy_compile_s), the others' do not
-    run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
-    cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
+    if [ "${EVAL_ALONE:-1}" = 1 ]; then  # EVAL_ALONE=0: straight to all tasks (they pay the first-use builds too)
+      run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
+      cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
+    fi
     # EVAL_ONE_PROGRAM=1: all tasks in one program instead (1600 worlds; run G's 100-world rollout ran at about the
     # per-step time of run C's 1024-world bench, so more worlds per program is the throughput lever; run E's
     # attempt included the fresh machine's kernel build)
