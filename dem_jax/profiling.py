@@ -155,7 +155,8 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
     names = op_names(hlo)
     summary = summarise(device_events(load_trace(out)), names, calls, depth, kernels=True)
     dev = jax.devices()[0]
-    summary.update(fast_head=fast_head, packed=packed, depthwise=depthwise, downsample=downsample, device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", config=config, batch=batch,
+    summary.update(fast_head=fast_head, packed=packed, depthwise=depthwise, downsample=downsample,
+                   device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", config=config, batch=batch,
                    per_step=per_step, calls=calls, wall_ms_median_traced=statistics.median(walls),
                    hlo_instructions_with_op_name=len(names))
     with open(os.path.join(out, "profile_summary.json"), "w") as fh:
@@ -165,7 +166,8 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
 
 def table(s: dict, top: int = 25) -> str:
     lines = [f"{s['device']} config={s['config']} batch={s['batch']} per_step={s['per_step']}: "
-             f"wall {s['wall_ms_median_traced']:.3f} ms/call (traced), device ops {s['device_us_per_call']:.1f} us/call "
+             f"wall {s['wall_ms_median_traced']:.3f} ms/call (traced), "
+             f"device ops {s['device_us_per_call']:.1f} us/call "
              f"in {s['ops_per_call']:.0f} ops/call ({s['events_without_hlo_metadata']} events without metadata)",
              "| part | us/call | ops/call | share |", "|---|---|---|---|"]
     for r in s["parts"][:top]:
