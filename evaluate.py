@@ -7,8 +7,9 @@
 
 Every task's episodes run as batched rollouts of compiled programs (physics, both cameras, the policy; with
 several tasks, one env of all of them compiled once, unless --program-per-task); instructions are held-out
-evaluation paraphrases; layouts come from the evaluation seed range (disjoint from the demonstrations'). Writes ``results.json`` / ``results.md`` and MP4s of the first
-``--videos`` episodes per task into ``--out``, and each task's results as soon as it is done into
+evaluation paraphrases; layouts come from the evaluation seed range (disjoint from the demonstrations').
+Writes ``results.json`` / ``results.md`` and MP4s of the first ``--videos`` episodes per task into ``--out``,
+and each task's results as soon as it is done into
 ``<out>/tasks/<Task>.json``: a re-run into the same ``--out`` with the same policy (params hash) and settings
 keeps those tasks and evaluates only the rest (``--overwrite`` re-runs all). See docs/evaluation.md.
 """

@@ -3,7 +3,8 @@
 Prints (and with ``--json`` writes) the compile time, the mean/median train-step wall time [ms], the peak
 device memory (where the backend reports it) and the throughput [samples/s] at the config's global batch over
 all visible devices. Data comes from the synthetic source (same shapes as the loader) so the number measures
-the step, not video decoding; the batch is built once and re-used. Extra ``--config.key=value`` overrides apply (e.g. ``--config.batch_size=32``).
+the step, not video decoding; the batch is built once and re-used. Extra ``--config.key=value`` overrides
+apply (e.g. ``--config.batch_size=32``).
 """
 from __future__ import annotations
 
