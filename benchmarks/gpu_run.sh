@@ -119,24 +119,16 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
     args="$src --tasks all --episodes 100 --num-envs 100 --resolution 256 --videos 0 --compute-dtype bfloat16"
     args="$args --out /root/ev"
-    # run E (2026-12-19): all 15 tasks in one program (1500 worlds) did not finish compiling in ~8 min. Run G
-    # (2026-12-20): OpenDrawer alone did not finish in 240 s on a fresh machine, then did in 142 s (compile 31.5 s,
-    # rollout 24.8 s; a real compile: its host callbacks kept it out of the persistent cache). First OpenDrawer
-    # alone (a fresh machine's first-use builds); then every task, one program each, saved per task in /root/ev/tasks;
-    # then OpenDrawer's 8-step program twice in an empty XLA cache (the split loop has no callbacks): the first
-    # compile_s a cold XLA compile, the second a cache load
-    # (OpenDrawer kept; --compile-workers 8 finished no task in 545 s in run G: one at a time first,
-    # EVAL_WORKERS=2 to try the overlap). Since run G the DEM policy's call is one shared program (the split
-    # loop): the first task's compile_s includes it (its policy_compile_s), the others' do not
+    # OpenDrawer alone (a fresh machine's first-use builds), every task (saved per task in /root/ev/tasks,
+    # OpenDrawer kept), then OpenDrawer's 8-step program twice in an empty XLA cache (cold compile vs cache load).
+    # The history (runs E and G) is in docs/performance.md, "Closed-loop evaluation".
     if [ "${EVAL_ALONE:-1}" = 1 ]; then  # EVAL_ALONE=0: straight to all tasks (they pay the first-use builds too)
       run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
       cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
     fi
-    # EVAL_ONE_PROGRAM=1: all tasks in one program instead (1600 worlds; run G's 100-world rollout ran at about the
-    # per-step time of run C's 1024-world bench, so more worlds per program is the throughput lever; run E's
-    # attempt included the fresh machine's kernel build)
-    # Since 2026-12-20 07:40 the tasks share one env and its programs (one compile for all; EVAL_PER_TASK=1: a
-    # program per task, EVAL_WORKERS compiles at once); if that form fails (not a timeout), the per-task form
+    # The tasks share one env and its programs (one compile for all; EVAL_PER_TASK=1: a program per task,
+    # EVAL_WORKERS compiles at once; if the shared form fails, not by timeout, the per-task form runs);
+    # EVAL_ONE_PROGRAM=1: all tasks in one program of 1600 worlds (more worlds per program: the throughput lever)
     more=""
     [ -n "$EVAL_PER_TASK" ] && more="--program-per-task --compile-workers ${EVAL_WORKERS:-1}"
     [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
@@ -145,7 +137,6 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     [ -z "$more" ] && [ $rc != 0 ] && [ $rc != 124 ] && [ $rc != 137 ] && \
       run timeout $((${EVAL_TIMEOUT:-$((580 - t0))} - SECONDS + t0)) python evaluate.py $args --program-per-task
     cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null
-    # last (the all-task run comes first since 2026-12-20 07:30: it is the one the goal needs)
     rm -rf /root/xla_split  # empty at the cold run (a re-run of this step would find it filled)
     for k in cold warm; do
       DEM_JAX_CACHE=/root/xla_split run timeout 300 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} \
