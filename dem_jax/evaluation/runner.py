@@ -17,8 +17,9 @@ wall / compile times are the shared program's divided by ``T``.
 
 Several tasks one at a time (the default form) share their programs too: one env of all the evaluated tasks
 (``envs.make(list_of_tasks)``) with ``N`` worlds, reset with every world on the task at hand, so the reset, the
-rollout's programs and the policy call are compiled once for all tasks (the first task's ``compile_s`` holds
-them, the others' are 0) instead of once per task (``shared_programs=False``: one MJX env and program per task).
+rollout's programs and the policy call are compiled once for all tasks instead of once per task
+(``shared_programs=False``: one MJX env and program per task). The first task's ``compile_s`` holds the rollout's
+compile, the others' are 0 (the reset compiles at the first reset, outside ``compile_s`` in either form).
 On a 2-core CPU (2 worlds, 32^2) the 16-task env's reset compiled in 26 + 78 s (lower + XLA) against OpenDrawer's
 20 + 50 s alone, and its step in 18 + 53 s against 19 + 61 s.
 """
