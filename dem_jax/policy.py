@@ -312,8 +312,7 @@ class Policy:
         if images.shape[1] != c.num_cameras:
             raise ValueError(f"images have {images.shape[1]} cameras, config.num_cameras = {c.num_cameras}")
         if getattr(state, "ndim", 0) != 2 or state.shape != (images.shape[0], c.proprio_dim):
-            raise ValueError(f"state must be [B={images.shape[0]}, {c.proprio_dim}], "
-                             f"got {getattr(state, 'shape', None)}")
+            raise ValueError(f"state must be [{images.shape[0]}, {c.proprio_dim}], got {getattr(state, 'shape', None)}")
 
     def _check_length(self, texts: Sequence[str]) -> None:
         if self.language is None or self.language.kind not in ("minilm", "neobert", "bert"):
