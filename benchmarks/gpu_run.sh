@@ -132,10 +132,10 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     more=""
     [ -n "$EVAL_PER_TASK" ] && more="--program-per-task --compile-workers ${EVAL_WORKERS:-1}"
     [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
-    t0=$SECONDS
-    run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args $more; rc=$?
+    end=$((SECONDS + ${EVAL_TIMEOUT:-$((580 - SECONDS))}))  # both tries share this limit
+    run timeout $((end - SECONDS)) python evaluate.py $args $more; rc=$?
     [ -z "$more" ] && [ $rc != 0 ] && [ $rc != 124 ] && [ $rc != 137 ] && \
-      run timeout $((${EVAL_TIMEOUT:-$((580 - t0))} - SECONDS + t0)) python evaluate.py $args --program-per-task
+      run timeout $((end - SECONDS)) python evaluate.py $args --program-per-task
     cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null
     rm -rf /root/xla_split  # empty at the cold run (a re-run of this step would find it filled)
     for k in cold warm; do
