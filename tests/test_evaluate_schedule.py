@@ -57,13 +57,16 @@ class _Cache:
             self.events.append(("reset", group[tid]))
             return group[tid]
 
-        return SimpleNamespace(reset=reset, instruction=lambda state: [envs.TASKS[state]().instruction(0)] * num_worlds)
+        return SimpleNamespace(reset=reset, instruction=lambda state: [envs.TASKS[state]().instruction(0)] * num_worlds,
+                               horizon=max(envs.TASKS[t]().horizon for t in group))
 
     def policy(self, policy, env_key, env):
         return SimpleNamespace(params=None, encode=None)
 
     def rollout(self, env_key, env, policy, **options):
         task, n = env_key[0], env_key[1]
+        self.options = getattr(self, "options", {})
+        self.options[task] = options
         return self.rollouts.setdefault(task, _Rollout(task, n, self.events, self.lock))
 
 
@@ -112,3 +115,19 @@ def test_shared_programs_compile_once_for_all_tasks(workers):
     # a single task keeps its own env
     one = runner.evaluate("zero", tasks=TASKS[:1], episodes=2, num_envs=2, resolution=16, cache=_Cache(), log=None)
     assert not one["config"]["shared_programs"]
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_max_steps_caps_each_task_at_its_horizon_in_both_forms(shared):
+    # TurnOnMicrowave: horizon 450, CloseFridge 900; a cap of 600 is 450 / 600 with a program per task (it used to
+    # raise for the short task there) and 600 in the shared env (whose worlds stop at their own task's horizon)
+    horizons = [envs.TASKS[t]().horizon for t in TASKS[:2]]
+    assert horizons == [450, 900]
+    cache = _Cache()
+    runner.evaluate("zero", tasks=TASKS[:2], episodes=2, num_envs=2, resolution=16, cache=cache, log=None,
+                    max_steps=600, shared_programs=shared)
+    caps = {t: o["max_steps"] for t, o in cache.options.items()}
+    assert caps == ({tuple(TASKS[:2]): 600} if shared else {TASKS[0]: 450, TASKS[1]: 600})
+    with pytest.raises(ValueError, match="max_steps=0"):
+        runner.evaluate("zero", tasks=TASKS[:2], episodes=2, num_envs=2, resolution=16, cache=_Cache(), log=None,
+                        max_steps=0, shared_programs=shared)

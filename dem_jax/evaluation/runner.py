@@ -120,7 +120,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       policy: a :class:`PolicyFn` or a reference policy name (``expert | random | zero``).
       params: the policy's params (default ``policy.params``); an argument of the compiled program.
       replan: actions executed per policy call (default: the policy's; forced to 1 for H = 1).
-      max_steps: control steps per episode (default: the task's horizon).
+      max_steps: a cap on control steps per episode (default: none); each task still stops at its own horizon
+        (with a program per task too: a cap above a task's horizon is that horizon).
       seed / seed_offset: PRNG seed of resets (batch b: ``PRNGKey(seed + 2b)``), policy noise
         (``PRNGKey(seed + 2b + 1)``) and instructions / the layout seed range (default: evaluation).
       video_dir, video_episodes: write MP4s of the first ``video_episodes`` episodes of every task.
@@ -150,6 +151,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         raise ValueError("video_episodes > 0 needs video_dir")
     if compile_workers < 1:
         raise ValueError(f"compile_workers={compile_workers} must be >= 1")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps={max_steps} must be >= 1 (or None: each task's horizon)")
     names = task_names(tasks, envs.TASKS)
     cache = cache if cache is not None else EvalCache()
     n = min(num_envs, episodes)
@@ -180,7 +183,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         env_key = (group or task, n, resolution, seed_offset, render)
         env = cache.env(*env_key)
         pol = cache.policy(policy, env_key, env)
-        ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video,
+        cap = None if max_steps is None else min(max_steps, env.horizon)  # the same cap as in a shared env
+        ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=cap, video_worlds=k_video,
                            time_policy=time_policy)
         return env, pol, pol.params if prepared is None else prepared, ro
 
