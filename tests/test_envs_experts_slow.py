@@ -16,23 +16,32 @@ def test_expert_success_200_seeds(task):
 
 @pytest.mark.slow
 def test_random_actions_rarely_succeed():
-    """Uniform random actions over a full horizon succeed on <= 2/16 worlds of every task (one batch of 16 each).
+    """Uniform random actions over a full horizon succeed on <= 2/16 worlds of every task (16 worlds each).
 
     A guard against success predicates that flailing meets often, not a fine measurement: measured random rates
     are 0-3 % (96 microwave episodes: 3 wins, random base drift parking the gripper on the button; faucet 1/32).
+    The tasks run as one mixed env (16 worlds each, one compile: ~28 min on a 2-core CPU against ~48 min for an
+    env per task); each task's wins are read at its own horizon.
     """
     import jax
+    import jax.numpy as jnp
+    import numpy as np
 
     from dem_jax.evaluation.policies import reference_policy
 
-    wins = {}
-    for task in sorted(envs.TASKS):
-        env = envs.make(task, num_worlds=16, render=False)
-        random_act = reference_policy("random", env).act   # the policy `evaluate.py --policy random` runs
-        s = env.reset(jax.random.PRNGKey(7))
-        rng = jax.random.PRNGKey(8)
-        for _ in range(env.horizon):
-            rng, k = jax.random.split(rng)
-            s = env.step_physics(s, random_act(None, s, None, k)[:, 0])
-        wins[task] = int(s.metrics["success_ever"].sum())
+    names, per = sorted(envs.TASKS), 16
+    env = envs.make(names, num_worlds=per * len(names), render=False)
+    random_act = reference_policy("random", env).act   # the policy `evaluate.py --policy random` runs
+    task_of = np.repeat(np.arange(len(names)), per)
+    s = env.reset(jax.random.PRNGKey(7), jnp.asarray(task_of, jnp.int32))
+    assert np.asarray(s.info["task_id"]).tolist() == task_of.tolist()
+    horizons = {t: envs.TASKS[t]().horizon for t in names}
+    rng, wins = jax.random.PRNGKey(8), {}
+    for step in range(1, env.horizon + 1):
+        rng, k = jax.random.split(rng)
+        s = env.step_physics(s, random_act(None, s, None, k)[:, 0])
+        for ti, t in enumerate(names):
+            if horizons[t] == step:
+                wins[t] = int(np.asarray(s.metrics["success_ever"])[task_of == ti].sum())
+    assert sorted(wins) == names
     assert all(n <= 2 for n in wins.values()), wins
