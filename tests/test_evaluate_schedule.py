@@ -44,7 +44,7 @@ class _Cache:
     """EvalCache's interface: env / policy / rollout per task, each recording into ``events``."""
 
     def __init__(self):
-        self.events, self.lock, self.rollouts = [], threading.Lock(), {}
+        self.events, self.lock, self.rollouts, self.options = [], threading.Lock(), {}, {}
 
     def env(self, task, num_worlds, resolution, seed_offset, render):
         """One task's env, or (a tuple of names) the env they share: reset(key, task_ids) on a task of it."""
@@ -65,7 +65,6 @@ class _Cache:
 
     def rollout(self, env_key, env, policy, **options):
         task, n = env_key[0], env_key[1]
-        self.options = getattr(self, "options", {})
         self.options[task] = options
         return self.rollouts.setdefault(task, _Rollout(task, n, self.events, self.lock))
 
@@ -119,15 +118,17 @@ def test_shared_programs_compile_once_for_all_tasks(workers):
 
 @pytest.mark.parametrize("shared", [False, True])
 def test_max_steps_caps_each_task_at_its_horizon_in_both_forms(shared):
-    # TurnOnMicrowave: horizon 450, CloseFridge 900; a cap of 600 is 450 / 600 with a program per task (it used to
-    # raise for the short task there) and 600 in the shared env (whose worlds stop at their own task's horizon)
+    # TurnOnMicrowave: horizon 450, CloseFridge 900. A cap of 600 is 450 / 600 with a program per task (it used to
+    # raise for the short task there) and 600 in the shared env (whose worlds stop at their own task's horizon);
+    # one of 2000 is each env's horizon (the shared env's: the longest task's), in neither form an error
     horizons = [envs.TASKS[t]().horizon for t in TASKS[:2]]
     assert horizons == [450, 900]
-    cache = _Cache()
-    runner.evaluate("zero", tasks=TASKS[:2], episodes=2, num_envs=2, resolution=16, cache=cache, log=None,
-                    max_steps=600, shared_programs=shared)
-    caps = {t: o["max_steps"] for t, o in cache.options.items()}
-    assert caps == ({tuple(TASKS[:2]): 600} if shared else {TASKS[0]: 450, TASKS[1]: 600})
+    for cap, want in [(600, (450, 600, 600)), (2000, (450, 900, 900))]:
+        cache = _Cache()
+        runner.evaluate("zero", tasks=TASKS[:2], episodes=2, num_envs=2, resolution=16, cache=cache, log=None,
+                        max_steps=cap, shared_programs=shared)
+        caps = {t: o["max_steps"] for t, o in cache.options.items()}
+        assert caps == ({tuple(TASKS[:2]): want[2]} if shared else {TASKS[0]: want[0], TASKS[1]: want[1]})
     with pytest.raises(ValueError, match="max_steps=0"):
         runner.evaluate("zero", tasks=TASKS[:2], episodes=2, num_envs=2, resolution=16, cache=_Cache(), log=None,
                         max_steps=0, shared_programs=shared)

@@ -342,7 +342,8 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
     env = cache.env(*env_key)
     pol = cache.policy(policy, env_key, env)
-    ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=max_steps, video_worlds=k_video * t_n,
+    cap = None if max_steps is None else min(max_steps, env.horizon)  # as in evaluate's other forms
+    ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=cap, video_worlds=k_video * t_n,
                        time_policy=time_policy)
     p = pol.params if params is None else params
     res = {t: {"succ": [], "length": [], "seeds": [], "texts": [], "slots": [], "videos": []} for t in names}
