@@ -183,9 +183,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         env_key = (group or task, n, resolution, seed_offset, render)
         env = cache.env(*env_key)
         pol = cache.policy(policy, env_key, env)
-        cap = None if max_steps is None else min(max_steps, env.horizon)  # the same cap as in a shared env
-        ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=cap, video_worlds=k_video,
-                           time_policy=time_policy)
+        ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=_step_cap(max_steps, env),
+                           video_worlds=k_video, time_policy=time_policy)
         return env, pol, pol.params if prepared is None else prepared, ro
 
     def batch_inputs(env, pol, task, b):
@@ -276,6 +275,12 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
             "videos": videos}
 
 
+def _step_cap(max_steps: int | None, env) -> int | None:
+    """The rollout's ``max_steps`` in every form: the cap, at most ``env.horizon`` (each world still stops at its own
+    task's horizon), or None (the horizon)."""
+    return None if max_steps is None else min(max_steps, env.horizon)
+
+
 def _task_entry(task, succ, length, seeds, texts, slots, lat, compile_s, wall, steps, n, batches, replan) -> dict:
     """A task's results entry: ``report.task_entry`` (with ``by_slot``) + latencies, times, world-steps and
     per-episode lists."""
@@ -342,9 +347,8 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
     env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
     env = cache.env(*env_key)
     pol = cache.policy(policy, env_key, env)
-    cap = None if max_steps is None else min(max_steps, env.horizon)  # as in evaluate's other forms
-    ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=cap, video_worlds=k_video * t_n,
-                       time_policy=time_policy)
+    ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=_step_cap(max_steps, env),
+                       video_worlds=k_video * t_n, time_policy=time_policy)
     p = pol.params if params is None else params
     res = {t: {"succ": [], "length": [], "seeds": [], "texts": [], "slots": [], "videos": []} for t in names}
     lat, wall, steps, compile_s = [], 0.0, 0, 0.0
