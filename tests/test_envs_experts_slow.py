@@ -35,13 +35,13 @@ def test_random_actions_rarely_succeed():
     task_of = np.repeat(np.arange(len(names)), per)
     s = env.reset(jax.random.PRNGKey(7), jnp.asarray(task_of, jnp.int32))
     assert np.asarray(s.info["task_id"]).tolist() == task_of.tolist()
-    horizons = {t: envs.TASKS[t]().horizon for t in names}
+    assert env.task_horizons.tolist() == [envs.TASKS[t]().horizon for t in names]  # each world's own horizon
     rng, wins = jax.random.PRNGKey(8), {}
     for step in range(1, env.horizon + 1):
         rng, k = jax.random.split(rng)
         s = env.step_physics(s, random_act(None, s, None, k)[:, 0])
         for ti, t in enumerate(names):
-            if horizons[t] == step:
+            if env.task_horizons[ti] == step:
                 wins[t] = int(np.asarray(s.metrics["success_ever"])[task_of == ti].sum())
     assert sorted(wins) == names
     assert all(n <= 2 for n in wins.values()), wins
