@@ -24,6 +24,7 @@ class Ids:
     obj_q: int             # qpos adr of obj free joint (pos 3 + quat 4)
     mug_q: int
     lid_q: int             # the blender lid's free joint
+    plate_q: int           # the plate's (PickPlaceSinkToCounter's container's) free joint
     ctrl_base: np.ndarray  # actuator ids [4]
     ctrl_arm: np.ndarray   # [7]
     ctrl_finger: np.ndarray  # [2]
@@ -57,7 +58,7 @@ def make(m: mujoco.MjModel) -> Ids:
         arm_v=np.array([_jv(m, j) for j in robot.ARM_JOINTS]),
         finger_q=np.array([_jq(m, j) for j in robot.FINGER_JOINTS]),
         fix_q={j: _jq(m, j) for j in FIXTURE_JOINTS},
-        obj_q=_jq(m, "obj"), mug_q=_jq(m, "mug"), lid_q=_jq(m, "lid"),
+        obj_q=_jq(m, "obj"), mug_q=_jq(m, "mug"), lid_q=_jq(m, "lid"), plate_q=_jq(m, "plate"),
         ctrl_base=np.array([_act(m, f"a_{j}") for j in robot.BASE_JOINTS]),
         ctrl_arm=np.array([_act(m, f"a_{j}") for j in robot.ARM_JOINTS]),
         ctrl_finger=np.array([_act(m, "a_finger1"), _act(m, "a_finger2")]),

@@ -7,10 +7,10 @@ per-world `body_pos` (and colours, lights, camera jitter) — the structure neve
 compilation serves all tasks and layouts.
 
 Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `pan` on one of the 4
-`BURNERS`), `sink` (faucet lever `faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push
+`BURNERS`), `sink` (a basin on the counter; faucet lever `faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push
 button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
-`obj` (box, pick-place), `mug`. Beyond the slots (+y) stand the small appliances of `envs.appliances`: the kettle,
+`obj` (box, pick-place), `mug`, `plate` (the container of PickPlaceSinkToCounter). Beyond the slots (+y) stand the small appliances of `envs.appliances`: the kettle,
 the dishwasher, the stand mixer, the blender and its free `lid`, the toaster oven (door `to_door`). At the other end
 stands the `fridge` (door `fridge_door`, hinge about z on its counter side; only its handle bar `FRIDGE_BAR`
 collides).
@@ -52,6 +52,12 @@ FRIDGE_RANGE = 1.6        # door travel (rad); RoboCasa normalises by pi/2
 FRIDGE_BAR = (0.035, 0.0175, 0.95, 1.40)   # handle bar: its outer face's distance in front of the door's outer
                                            # face, half width, bottom, top (m)
 FRIDGE_BAR_IN = 0.0475    # the bar's centre line, in from the door's free edge (m)
+SINK_BASIN = ((0.58, 0.86), (-0.22, 0.02))   # basin inside, sink frame: x, y ranges (m)
+SINK_FLOOR = 0.008        # basin floor top above the counter top (m)
+SINK_WALL = 0.10          # basin wall height above the counter top (m)
+PLATE_HALF = (0.065, 0.065, 0.005)   # the plate's (container's) floor half sizes (m); its rim is drawn only
+PLATE_RIM = 0.015         # rim height above the plate floor's top (m)
+PLATE_PARK = (0.88, 3.30)  # where the plate waits when a task does not use it: the blender counter's back corner
 
 
 def _room(b: Builder) -> str:
@@ -88,8 +94,16 @@ def _stove(b: Builder) -> str:
 
 
 def _sink(b: Builder) -> str:
-    g = [b.box((0.52, -0.24, 0), (0.88, 0.24, 0.004), "steel"),
-         b.box((0.55, -0.21, 0.0), (0.85, 0.21, 0.006), "dark"),
+    """The sink: a basin standing on the counter (floor and four walls `SINK_WALL` high; they collide with objects
+    only, so the box of PickPlaceSinkToCounter must be lifted over them), the faucet behind it and the faucet lever
+    `faucet_handle` right of it. The basin's right wall stays clear of the lever's sweep (it turns toward -y)."""
+    (x0, x1), (y0, y1), (h, t) = SINK_BASIN[0], SINK_BASIN[1], (SINK_WALL, 0.015)
+    g = [b.box((0.52, -0.24, 0), (0.92, 0.24, 0.004), "steel"),                       # deck (drawn only)
+         b.box((x0, y0, 0), (x1, y1, SINK_FLOOR), "dark", collision.STATIC),           # basin floor
+         b.box((x0 - t, y0 - t, 0), (x0, y1 + t, h), "steel", collision.STATIC),       # front wall
+         b.box((x1, y0 - t, 0), (x1 + t, y1 + t, h), "steel", collision.STATIC),       # back wall
+         b.box((x0, y0 - t, 0), (x1, y0, h), "steel", collision.STATIC),               # left wall
+         b.box((x0, y1, 0), (x1, y1 + t, h), "steel", collision.STATIC),               # right wall
          b.box((0.93, -0.02, 0), (0.97, 0.02, 0.30), "steel"),
          b.box((0.78, -0.015, 0.27), (0.95, 0.015, 0.30), "steel"),
          '<body name="faucet_handle" pos="0.92 0.17 0.0">'
@@ -203,7 +217,16 @@ def _objects(b: Builder) -> str:
                   'mass="0.15" friction="1.5 0.01 0.001" condim="3"')
          + b.box((-0.01, MUG_HALF[1], -0.025), (0.01, MUG_HALF[1] + 0.025, 0.025), "mug")
          + "</body>")
-    return o + m
+    (px, py, pz), r = PLATE_HALF, 0.006
+    p = (f'<body name="plate" pos="{PLATE_PARK[0]} {PLATE_PARK[1]} {COUNTER_Z + pz}"><freejoint name="plate"/>'
+         + b.geom("box", PLATE_HALF, (0, 0, 0), "accent", collision.OBJECT,
+                  'mass="0.2" friction="1.0 0.01 0.001" condim="3"')
+         + b.box((-px, -py, pz), (px, -py + r, pz + PLATE_RIM), "accent")
+         + b.box((-px, py - r, pz), (px, py, pz + PLATE_RIM), "accent")
+         + b.box((-px, -py + r, pz), (-px + r, py - r, pz + PLATE_RIM), "accent")
+         + b.box((px - r, -py + r, pz), (px, py - r, pz + PLATE_RIM), "accent")
+         + "</body>")
+    return o + m + p
 
 
 SCENE_CAM_POS = (-0.55, 0.30, 1.75)       # base frame (m)

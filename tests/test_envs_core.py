@@ -19,7 +19,7 @@ def test_registry_and_categories():
         assert name in envs.CATEGORIES[cls.category]
         assert envs.default_config(name)["horizon"] == cls.horizon
     with pytest.raises(ValueError, match="not implemented"):
-        envs.make("PickPlaceSinkToCounter")
+        envs.make("PickPlaceToasterToCounter")
     with pytest.raises(ValueError, match="unknown"):
         envs.make("Nope")
     with pytest.raises(ValueError, match="overrides"):
@@ -201,6 +201,38 @@ def test_pick_place_counter_to_stove_init_and_predicate(env, state0, world_of):
     lays = jax.vmap(lambda k: layout.sample(k, env.mjm, env.kit.geom_palette, env.ids)[1])(
         jax.random.split(jax.random.PRNGKey(3), 32))
     assert set(np.asarray(lays["pan_burner"]).tolist()) == set(range(len(km.BURNERS)))
+
+
+def test_pick_place_sink_to_counter_init_and_predicate(env, state0, world_of):
+    """The box lies in the sink's basin, the plate on the counter beside the sink (other tasks park it on the blender
+    counter); `in_plate` holds only for a box resting on the plate near its centre, with the plate on the counter."""
+    from envs import kitchen_mjcf as km
+    from envs.tasks import pick_place_sink_to_counter as psc
+    w = world_of(env, state0, "PickPlaceSinkToCounter")
+    d = jax.tree.map(lambda x: x[w], state0.data)
+    info = jax.tree.map(lambda x: x[w], state0.info)
+    box, sink = np.asarray(d.xpos[env.ids.body["obj"]]), np.asarray(d.xpos[env.ids.body["sink"]])
+    plate = np.asarray(d.xpos[env.ids.body["plate"]])
+    (x0, x1), (y0, y1) = km.SINK_BASIN
+    rel = box - sink
+    assert x0 + 0.05 < rel[0] < x1 - 0.05 and y0 + 0.05 < rel[1] < y1 - 0.05, rel
+    assert psc.FLOOR_Z < box[2] < km.COUNTER_Z + km.SINK_WALL - 0.04, box   # below the walls' top
+    assert psc.PLATE_DY[0] - 1e-6 < abs(plate[1] - sink[1]) < psc.PLATE_DY[1] + 1e-6, (plate, sink)
+    assert abs(plate[2] - km.COUNTER_Z - km.PLATE_HALF[2]) < 0.003 and abs(plate[1]) < 1.5, plate
+    np.testing.assert_allclose(np.asarray(info["goal"][5:7]), plate[:2], atol=0.011)   # the expert's place point
+    other = world_of(env, state0, "OpenDrawer")
+    np.testing.assert_allclose(np.asarray(state0.data.xpos[other, env.ids.body["plate"]])[:2], km.PLATE_PARK,
+                               atol=0.003)
+    ctx, bid, pid = env.ctx, env.ids.body["obj"], env.ids.body["plate"]
+    assert not bool(psc.in_plate(ctx, d, info))
+    half_z = float(info["fields"]["geom_size"][int(env.mjm.body_geomadr[bid]), 2])
+    top = np.asarray(psc.plate_top(ctx, d))
+    flat = d.replace(xmat=d.xmat.at[bid].set(jp.eye(3).reshape(d.xmat[bid].shape)))
+    for off, lift, want in (((0.02, -0.02, 0.001), 0.0, True), ((0.0, 0.0, 0.03), 0.0, False),
+                            ((0.05, 0.0, 0.001), 0.0, False), ((0.0, 0.0, 0.001), 0.03, False)):
+        moved = flat.replace(xpos=flat.xpos.at[bid].set(jp.asarray(top + np.array(off) + [0, 0, half_z + lift]))
+                             .at[pid].add(jp.array([0.0, 0.0, lift])))
+        assert bool(psc.in_plate(ctx, moved, info)) is want, (off, lift)
 
 
 def test_close_fridge_init_bar_and_predicate(env, state0, world_of):

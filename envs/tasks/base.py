@@ -155,7 +155,8 @@ def uniform(rng, lo, hi, shape=()):
 
 
 def park_objects(ctx, qpos, layout, rng):
-    """Puts the pick object and the mug on the prep counter (distractors) and the blender's lid on its jar."""
+    """Puts the pick object and the mug on the prep counter (distractors), the blender's lid on its jar and the plate
+    in its corner of the blender counter (`kitchen_mjcf.PLATE_PARK`)."""
     k = jax.random.split(rng, 4)
     py = layout["fixture_y"][km.COUNTER_FIXTURES.index("prep")]
     z = km.COUNTER_Z
@@ -164,4 +165,5 @@ def park_objects(ctx, qpos, layout, rng):
     qpos = set_free(qpos, ctx.ids.mug_q, jp.array(
         [uniform(k[2], 0.75, 0.85), py + uniform(k[3], -0.25, -0.1), z + 0.05]))
     lid = jp.concatenate([layout["blender_xy"], jp.array([ap.LID_CLOSED_Z + 0.001])])
-    return set_free(qpos, ctx.ids.lid_q, lid)
+    qpos = set_free(qpos, ctx.ids.lid_q, lid)
+    return set_free(qpos, ctx.ids.plate_q, jp.array([*km.PLATE_PARK, z + km.PLATE_HALF[2] + 0.001]))
