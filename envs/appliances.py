@@ -6,7 +6,8 @@ toward the robot, only its handle bar collides); past it the counter run `MIXER_
 then the counter run `BLENDER_Y`, whose top collides, with the `blender` (its jar's top collides; its xy per
 episode) and the free `lid` (a square plate with a knob on top, where the fingers pinch it); last the counter run
 `TOASTER_Y` (drawn only) with the `toaster_oven` (door `to_door`, hinge about y at its front bottom edge; only the
-door's handle bar collides; its xy per episode).
+door's handle bar collides; its xy per episode); past it the counter run `POPUP_Y`, whose top collides, with the
+pop-up `toaster` (two slots whose floors and walls collide with objects; its xy per episode).
 
 Frames as in `envs.kitchen_mjcf`: x from the robot to the wall, z up, positions in m.
 """
@@ -48,6 +49,12 @@ TO_DOOR = (0.012, 0.19, 0.17)   # door thickness, half width, height (m)
 TO_HANDLE = (0.025, 0.14, 0.145)   # handle bar (16 mm square, along y): its centre in front of the door's outer
                                    # face, half length, height along the door from the hinge (m)
 TO_RANGE = 1.0            # door travel (rad): it opens down toward the robot and rests on its stop at 57 degrees
+POPUP_Y = (4.0, 4.6)      # the pop-up toaster's counter run beyond the toaster oven's (y range, m); its top collides
+POPUP_XY = ((0.70, 0.76), (4.38, 4.46))   # pop-up toaster centre ranges (x, y; m), drawn per episode
+POPUP_SLOTS = (-0.045, 0.045)   # the two slots' centres along x (toaster frame, m); each 7 x 16 cm inside
+POPUP_SLOT = (0.035, 0.08)      # slot inside half sizes (x, y; m)
+POPUP_FLOOR = 0.11        # slot floor top above the counter top (m)
+POPUP_TOP = 0.15          # the toaster's top (and the slot walls' top) above the counter top (m)
 
 
 def side(b: Builder) -> str:
@@ -168,4 +175,25 @@ def toaster_oven(b: Builder) -> str:
          + b.box((-t - hx + 0.008, -hw, hz - 0.006), (-t, -hw + 0.012, hz + 0.006), "handle")   # its posts
          + b.box((-t - hx + 0.008, hw - 0.012, hz - 0.006), (-t, hw, hz + 0.006), "handle")
          + "</body></body>"]
+    return "\n".join(g)
+
+
+def popup_toaster(b: Builder) -> str:
+    """The counter run `POPUP_Y` (its top collides) and a pop-up toaster on it: two slots along y (`POPUP_SLOTS`,
+    `POPUP_SLOT`) whose floors and walls collide with objects only (the item stands in one and sticks out of the
+    top); the case below the slot floors and the lever are drawn only."""
+    (sx, sy), f, top, t = POPUP_SLOT, POPUP_FLOOR, POPUP_TOP, 0.02
+    hx, hy = POPUP_SLOTS[1] + sx + t, sy + t               # outer half sizes (m)
+    x, y = (np.mean(r) for r in POPUP_XY)
+    g = [*counter_run(b, *POPUP_Y, collision.STATIC),
+         f'<body name="toaster" pos="{x} {y} {COUNTER_Z}">',
+         b.box((-hx, -hy, 0), (hx, hy, f - 0.02), "appliance"),                          # case (drawn only)
+         b.box((-hx, -hy, f - 0.02), (hx, hy, f), "dark", collision.STATIC),              # slot floors
+         b.box((-hx, -hy, f), (hx, -sy, top), "appliance", collision.STATIC),             # side walls
+         b.box((-hx, sy, f), (hx, hy, top), "appliance", collision.STATIC),
+         b.box((-hx, -sy, f), (-hx + t, sy, top), "appliance", collision.STATIC),         # front, middle, back
+         b.box((-t / 2, -sy, f), (t / 2, sy, top), "appliance", collision.STATIC),
+         b.box((hx - t, -sy, f), (hx, sy, top), "appliance", collision.STATIC),
+         b.box((-0.03, -hy - 0.02, 0.07), (0.0, -hy, 0.09), "dark"),                     # lever (drawn only)
+         "</body>"]
     return "\n".join(g)

@@ -11,7 +11,7 @@ Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `p
 button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
 (wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
 `obj` (box, pick-place), `mug`, `plate` (the container of PickPlaceSinkToCounter). Beyond the slots (+y) stand the small appliances of `envs.appliances`: the kettle,
-the dishwasher, the stand mixer, the blender and its free `lid`, the toaster oven (door `to_door`). At the other end
+the dishwasher, the stand mixer, the blender and its free `lid`, the toaster oven (door `to_door`), the pop-up `toaster`. At the other end
 stands the `fridge` (door `fridge_door`, hinge about z on its counter side; only its handle bar `FRIDGE_BAR`
 collides).
 """
@@ -53,7 +53,7 @@ FRIDGE_BAR = (0.035, 0.0175, 0.95, 1.40)   # handle bar: its outer face's distan
                                            # face, half width, bottom, top (m)
 FRIDGE_BAR_IN = 0.0475    # the bar's centre line, in from the door's free edge (m)
 SINK_BASIN = ((0.58, 0.86), (-0.22, 0.02))   # basin inside, sink frame: x, y ranges (m)
-SINK_FLOOR = 0.008        # basin floor top above the counter top (m)
+SINK_FLOOR = 0.015        # basin floor top above the counter top (m): a plate in the basin is not "on the counter"
 SINK_WALL = 0.10          # basin wall height above the counter top (m)
 PLATE_HALF = (0.065, 0.065, 0.005)   # the plate's (container's) floor half sizes (m); its rim is drawn only
 PLATE_RIM = 0.015         # rim height above the plate floor's top (m)
@@ -63,7 +63,7 @@ PLATE_PARK = (0.88, 3.30)  # where the plate waits when a task does not use it: 
 def _room(b: Builder) -> str:
     b.palette["floor"] = "floor"
     g = ['<geom name="floor" type="plane" size="4 4 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
-         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, appliances.TOASTER_Y[1] + 0.1, 2.4), "wall"),
+         b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, appliances.POPUP_Y[1] + 0.1, 2.4), "wall"),
          *counter_run(b, -1.5, 1.5, collision.STATIC)]
     return "\n".join(g)
 
@@ -255,7 +255,8 @@ def build(timestep: float = 0.01) -> Kitchen:
     assets = "".join(f'<mesh name="{n}" file="{os.path.join(root, p)}"/>' for n, p in meshes)
     fixtures = "\n".join([_room(b), _stove(b), _sink(b), _microwave(b), _coffee(b), _prep(b),
                           _cabinet(b), _drawer(b), appliances.side(b), appliances.dishwasher(b), appliances.mixer(b),
-                          appliances.blender(b), appliances.toaster_oven(b), _fridge(b),
+                          appliances.blender(b), appliances.toaster_oven(b), appliances.popup_toaster(b),
+                          _fridge(b),
                           _objects(b)])
     xml = f"""<mujoco model="dem_kitchen">
 <compiler angle="radian" autolimits="true"/>

@@ -7,11 +7,12 @@
   light_diffuse, cam_pos / cam_quat (scene camera jitter);
 - layout: what tasks need to know — `slot` int32 [5] (slot index of each counter fixture in
   kitchen_mjcf.COUNTER_FIXTURES order), `fixture_y` f32 [5] (m), `drawer_y`, `cabinet_y` (m), `pan_burner`
-  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy`, `blender_xy`, `toaster_xy` f32 [2] (m).
+  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy`, `blender_xy`, `toaster_xy`, `popup_xy` (the pop-up toaster) f32 [2] (m).
 The wall cabinet always hangs over the prep slot; the drawer sits under a random slot; the pan stands on a
 random burner; the kettle stands anywhere in `appliances.KETTLE_XY` on the side counter, the stand mixer anywhere
 in `appliances.MIXER_XY` on the counter beyond it, the blender anywhere in `appliances.BLENDER_XY` on the next one,
-the toaster oven anywhere in `appliances.TOASTER_XY` on the last.
+the toaster oven anywhere in `appliances.TOASTER_XY` on the next, the pop-up toaster anywhere in `appliances.POPUP_XY`
+on the last.
 """
 from __future__ import annotations
 
@@ -73,6 +74,10 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     toaster_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 4), (2,), minval=jp.array([tx0, ty0]),
                                     maxval=jp.array([tx1, ty1]))
     body_pos = body_pos.at[ids.body["toaster_oven"], :2].set(toaster_xy)
+    (px0, px1), (py0, py1) = ap.POPUP_XY   # ... and the pop-up toaster's from a sixth
+    popup_xy = jax.random.uniform(jax.random.fold_in(rng, len(ks) + 5), (2,), minval=jp.array([px0, py0]),
+                                  maxval=jp.array([px1, py1]))
+    body_pos = body_pos.at[ids.body["toaster"], :2].set(popup_xy)
 
     base = jp.asarray(_PAL_BASE)
     pal = jp.clip(base + jax.random.uniform(ks[2], base.shape, minval=-1, maxval=1)
@@ -111,5 +116,5 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
                   light_diffuse=light_diffuse, cam_pos=cam_pos, cam_quat=cam_quat)
     layout = dict(slot=slot, fixture_y=fixture_y, drawer_y=drawer_y, cabinet_y=prep_y, pan_burner=pan_burner,
                   kettle_xy=kettle_xy, mixer_xy=mixer_xy, blender_xy=blender_xy,
-                  toaster_xy=toaster_xy)
+                  toaster_xy=toaster_xy, popup_xy=popup_xy)
     return fields, layout

@@ -18,6 +18,7 @@ from envs.tasks.pick_place_counter_to_cabinet import PickPlaceCounterToCabinet
 from envs.tasks.pick_place_counter_to_stove import PickPlaceCounterToStove
 from envs.tasks.pick_place_drawer_to_counter import PickPlaceDrawerToCounter
 from envs.tasks.pick_place_sink_to_counter import PickPlaceSinkToCounter
+from envs.tasks.pick_place_toaster_to_counter import PickPlaceToasterToCounter
 from envs.tasks.slide_dishwasher_rack import SlideDishwasherRack
 from envs.tasks.turn_off_stove import TurnOffStove
 from envs.tasks.turn_on_electric_kettle import TurnOnElectricKettle
@@ -47,7 +48,7 @@ TASKS.update({cls.name: cls for cls in (PickPlaceDrawerToCounter, PickPlaceCount
 TASKS.update({cls.name: cls for cls in (TurnOnElectricKettle, CloseFridge)})
 TASKS.update({cls.name: cls for cls in (SlideDishwasherRack, OpenStandMixerHead)})
 TASKS.update({cls.name: cls for cls in (CloseBlenderLid, CloseToasterOvenDoor)})
-TASKS.update({cls.name: cls for cls in (PickPlaceSinkToCounter,)})
+TASKS.update({cls.name: cls for cls in (PickPlaceSinkToCounter, PickPlaceToasterToCounter)})
 
 
 def _task(name):

@@ -185,3 +185,31 @@ def test_close_toaster_oven_door_init_bar_and_predicate(env, state0, world_of):
         assert bool(task.success(env.ctx, d.replace(qpos=d.qpos.at[adr].set(t * ap.TO_RANGE)), info)) is want, t
     others = np.delete(np.asarray(state0.data.qpos[:, adr]), w)
     np.testing.assert_allclose(others, 0.0, atol=1e-6)
+
+
+def test_pick_place_toaster_to_counter_init_and_predicate(env, state0, world_of):
+    """The pop-up toaster stands on its counter run where the layout put it; the box stands in one of its slots, its
+    top out of the slot, its faces along the slot's walls; the plate lies on the same run toward the toaster oven.
+    Success needs the box on the plate near its centre and the gripper far (not the box lifted 3 cm)."""
+    from envs.tasks import pick_place as pp
+    from envs.tasks import pick_place_toaster_to_counter as ptc
+    w, d, info = _world(env, state0, world_of, "PickPlaceToasterToCounter")
+    toaster = _placed(env, d, info, "toaster", "popup_xy", ap.POPUP_XY, ap.POPUP_Y)
+    bid, pid = env.ids.body["obj"], env.ids.body["plate"]
+    box, plate = np.asarray(d.xpos[bid]), np.asarray(d.xpos[pid])
+    half = np.asarray(info["fields"]["geom_size"][int(env.mjm.body_geomadr[bid])])
+    rel = box - toaster
+    slot = min(ap.POPUP_SLOTS, key=lambda x: abs(rel[0] - x))
+    assert abs(rel[0] - slot) < 1e-3 and abs(rel[1]) + half[:2].max() < ap.POPUP_SLOT[1], (rel, half)
+    assert ptc.FLOOR_Z < box[2] - half[2] < ptc.FLOOR_Z + 0.015, box          # dropped from 2-14 mm at the first steps
+    assert ptc.FLOOR_Z + 2 * half[2] > km.COUNTER_Z + ap.POPUP_TOP + 0.015, half   # ... then sticks out of the slot
+    yaw = np.arctan2(np.asarray(d.xmat[bid]).reshape(3, 3)[1, 0], np.asarray(d.xmat[bid]).reshape(3, 3)[0, 0])
+    assert abs((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4) < 0.06, yaw        # faces along the slot's walls
+    assert ap.POPUP_Y[0] + km.PLATE_HALF[0] < plate[1] < toaster[1] - ptc.PLATE_DY[0] + 1e-6, (plate, toaster)
+    task = env.tasks[int(info["task_id"])]
+    assert not bool(task.success(env.ctx, d, info))
+    top = np.asarray(pp.plate_top(env.ctx, d))
+    flat = d.replace(xmat=d.xmat.at[bid].set(jp.eye(3).reshape(d.xmat[bid].shape)))
+    for lift, want in ((0.0, True), (0.03, False)):
+        moved = flat.replace(xpos=flat.xpos.at[bid].set(jp.asarray(top + [0.01, 0.0, half[2] + 0.001 + lift])))
+        assert bool(pp.in_plate(env.ctx, moved, info)) is want, lift

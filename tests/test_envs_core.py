@@ -10,16 +10,19 @@ import envs
 import jax
 import jax.numpy as jp
 
-def test_registry_and_categories():
+def test_registry_and_categories(monkeypatch):
     names = [t for ts in envs.CATEGORIES.values() for t in ts]
     assert len(names) == 18 and len(set(names)) == 18
     assert len(envs.CATEGORIES) == 8
-    assert set(envs.TASKS) <= set(names)
+    assert set(envs.TASKS) == set(names)   # all 18 implemented
     for name, cls in envs.TASKS.items():
         assert name in envs.CATEGORIES[cls.category]
         assert envs.default_config(name)["horizon"] == cls.horizon
-    with pytest.raises(ValueError, match="not implemented"):
+    # a listed task without a class (as the last two were until 2026-12-21) is named as such
+    monkeypatch.delitem(envs.registry.TASKS, "PickPlaceToasterToCounter")
+    with pytest.raises(ValueError, match="'PickPlaceToasterToCounter' is not implemented yet"):
         envs.make("PickPlaceToasterToCounter")
+    monkeypatch.undo()
     with pytest.raises(ValueError, match="unknown"):
         envs.make("Nope")
     with pytest.raises(ValueError, match="overrides"):
@@ -207,6 +210,7 @@ def test_pick_place_sink_to_counter_init_and_predicate(env, state0, world_of):
     """The box lies in the sink's basin, the plate on the counter beside the sink (other tasks park it on the blender
     counter); `in_plate` holds only for a box resting on the plate near its centre, with the plate on the counter."""
     from envs import kitchen_mjcf as km
+    from envs.tasks import pick_place as pp
     from envs.tasks import pick_place_sink_to_counter as psc
     w = world_of(env, state0, "PickPlaceSinkToCounter")
     d = jax.tree.map(lambda x: x[w], state0.data)
@@ -224,15 +228,15 @@ def test_pick_place_sink_to_counter_init_and_predicate(env, state0, world_of):
     np.testing.assert_allclose(np.asarray(state0.data.xpos[other, env.ids.body["plate"]])[:2], km.PLATE_PARK,
                                atol=0.003)
     ctx, bid, pid = env.ctx, env.ids.body["obj"], env.ids.body["plate"]
-    assert not bool(psc.in_plate(ctx, d, info))
+    assert not bool(pp.in_plate(ctx, d, info))
     half_z = float(info["fields"]["geom_size"][int(env.mjm.body_geomadr[bid]), 2])
-    top = np.asarray(psc.plate_top(ctx, d))
+    top = np.asarray(pp.plate_top(ctx, d))
     flat = d.replace(xmat=d.xmat.at[bid].set(jp.eye(3).reshape(d.xmat[bid].shape)))
     for off, lift, want in (((0.02, -0.02, 0.001), 0.0, True), ((0.0, 0.0, 0.03), 0.0, False),
                             ((0.05, 0.0, 0.001), 0.0, False), ((0.0, 0.0, 0.001), 0.03, False)):
         moved = flat.replace(xpos=flat.xpos.at[bid].set(jp.asarray(top + np.array(off) + [0, 0, half_z + lift]))
                              .at[pid].add(jp.array([0.0, 0.0, lift])))
-        assert bool(psc.in_plate(ctx, moved, info)) is want, (off, lift)
+        assert bool(pp.in_plate(ctx, moved, info)) is want, (off, lift)
 
 
 def test_close_fridge_init_bar_and_predicate(env, state0, world_of):

@@ -93,11 +93,14 @@ def test_markdown_table_layout(tmp_path):
                             "OpenDrawer; buttons: TurnOnMicrowave; navigation: NavigateKitchen). Not evaluated: ")
     assert "CloseToasterOvenDoor" in cover and "OpenDrawer" not in cover.split("Not evaluated: ")[1]
     assert "Not implemented yet" not in cover  # without `implemented` every missing task is "not evaluated"
-    split = report.coverage_line(r, envs.CATEGORIES, implemented=envs.TASKS)
+    # all 18 are implemented now; a suite without two of them names those apart from the skipped ones
+    implemented = {t: c for t, c in envs.TASKS.items() if t not in ("PickPlaceSinkToCounter", "CloseFridge")}
+    split = report.coverage_line(r, envs.CATEGORIES, implemented=implemented)
     skipped, absent = split.split(" Not evaluated: ")[1].split(" Not implemented yet: ")
     assert skipped.rstrip(".").split(", ") == [t for ts in envs.CATEGORIES.values() for t in ts
-                                               if t in envs.TASKS and t not in r["tasks"]]
-    assert len(absent.rstrip(".").split(", ")) == 18 - len(envs.TASKS) and "PickPlaceSinkToCounter" in absent
+                                               if t in implemented and t not in r["tasks"]]
+    assert absent.rstrip(".").split(", ") == ["PickPlaceSinkToCounter", "CloseFridge"]
+    assert " Not implemented yet" not in report.coverage_line(r, envs.CATEGORIES, implemented=envs.TASKS)
     done = dict(r, tasks={t: r["tasks"]["OpenDrawer"] for t in envs.TASKS})  # every implemented task evaluated
     assert " Not evaluated" not in report.coverage_line(done, envs.CATEGORIES, implemented=envs.TASKS)
     assert "![success per task](results.png)" in text and "results.png" not in report.to_markdown(r, envs.CATEGORIES)

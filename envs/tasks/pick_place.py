@@ -24,7 +24,9 @@ import jax
 import jax.numpy as jp
 import mujoco
 
+from envs import appliances as ap
 from envs import ik
+from envs import kitchen_mjcf as km
 from envs.tasks import base
 
 NEAR = 0.012        # ee-grasp point distance that triggers closing (m)
@@ -35,6 +37,10 @@ GAIN = (0.3, 0.45)
 STEP = 0.08         # the ee target is at most this far ahead of the ee (m)
 CLEAR = 0.09        # ee distance out of the object along the fingers before retreating (m)
 OPEN_GAP = 0.072    # finger gap above which the gripper counts as open (m)
+TOUCH = 0.006       # a bottom within this of a surface counts as resting on it (m; only boxes collide)
+IN_PLATE = 0.7 * km.PLATE_HALF[0]                  # box centre to plate centre, horizontal (m): RoboCasa's 0.7 x
+                                                   # the receptacle's radius
+PLATE_TOP = km.COUNTER_Z + 2 * km.PLATE_HALF[2]    # plate floor top when the plate lies on a counter (m, world)
 
 
 def ry(a):
@@ -58,6 +64,32 @@ def corners(d, bid, half):
 def bottom_z(ctx, d, info, body: str):
     """Height (m, world) of the lowest bounding-box corner of `body` (a box: first geom, this episode's size)."""
     return jp.min(corners(d, ctx.ids.body[body], obj_half(ctx, info, body))[:, 2])
+
+
+def put_plate(ctx, qpos, xy):
+    """qpos with the plate lying flat on a counter at xy [2] (m, world; 1 mm above it)."""
+    return base.set_free(qpos, ctx.ids.plate_q, jp.concatenate([xy, jp.array([km.COUNTER_Z + km.PLATE_HALF[2] + 0.001])]))
+
+
+def plate_top(ctx, d):
+    """Centre of the plate floor's top surface [3] (m, world)."""
+    b = ctx.ids.body["plate"]
+    return d.xpos[b] + d.xmat[b].reshape(3, 3)[:, 2] * km.PLATE_HALF[2]
+
+
+def in_plate(ctx, d, info):
+    """RoboCasa's "object in the container, container on the counter" for the box `obj` and the `plate`: the box's
+    lowest corner within TOUCH of the plate floor's top and its centre within IN_PLATE of the plate's in xy; the
+    plate's lowest corner within TOUCH of the counter top, its centre over a counter whose top collides (the slots'
+    slab, the blender's and the pop-up toaster's runs). In the sink's basin (floor 15 mm up) the plate is not."""
+    top = plate_top(ctx, d)
+    near = jp.linalg.norm((d.xpos[ctx.ids.body["obj"]] - top)[:2]) < IN_PLATE
+    rests = jp.abs(bottom_z(ctx, d, info, "obj") - top[2]) < TOUCH
+    p = d.xpos[ctx.ids.body["plate"]]
+    runs = ((-1.5, 1.5), ap.BLENDER_Y, ap.POPUP_Y)
+    over = (p[0] > km.COUNTER_X) & (p[0] < km.WALL_X) & jp.any(jp.array([(p[1] > a) & (p[1] < b) for a, b in runs]))
+    plate_bottom = jp.min(corners(d, ctx.ids.body["plate"], jp.asarray(km.PLATE_HALF))[:, 2])
+    return near & rests & over & (jp.abs(plate_bottom - km.COUNTER_Z) < TOUCH)
 
 
 def grasp_yaw(obj_yaw, robot_yaw):
