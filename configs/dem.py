@@ -7,7 +7,7 @@ Run:
   python train.py --config dem.py --config.batch_size=128 --config.optim.head_lr=2e-4   # overrides
 Variants (``:arg``): ``tiny`` (small ConvNeXt + small head + embedded MiniLM, 64^2 images, 2 tasks, minutes on
 CPU), ``test`` (synthetic data, microscopic model; tests), ``synthetic`` (the full model on synthetic batches,
-for benchmarking without a dataset), ``mid`` (ConvNeXt-T + small head at 128^2 on every implemented task (17), generates 50 demos
+for benchmarking without a dataset), ``mid`` (ConvNeXt-T + small head at 128^2 on all 18 tasks, generates 50 demos
 per task with 8 collectors, stops after 10 minutes: the end-to-end GPU run). Ablation rows live in
 ``configs/ablations/``.
 """
@@ -18,7 +18,7 @@ TINY_TASKS = ("OpenDrawer", "TurnOnSinkFaucet")  # two registered envs.TASKS wit
 MID_TASKS = ("OpenDrawer", "TurnOnSinkFaucet", "TurnOnMicrowave", "NavigateKitchen", "PickPlaceCounterToCabinet",
              "CoffeeSetupMug", "OpenCabinet", "TurnOffStove", "PickPlaceDrawerToCounter", "PickPlaceCounterToStove",
              "CloseFridge", "TurnOnElectricKettle", "SlideDishwasherRack", "OpenStandMixerHead", "CloseBlenderLid",
-             "CloseToasterOvenDoor")
+             "CloseToasterOvenDoor", "PickPlaceSinkToCounter", "PickPlaceToasterToCounter")
 
 
 def get_config(arg=None):

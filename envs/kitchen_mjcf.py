@@ -6,14 +6,14 @@ along y (`SLOTS_Y`); per episode `envs.layout` permutes which fixture is in whic
 per-world `body_pos` (and colours, lights, camera jitter) — the structure never changes, so one jit
 compilation serves all tasks and layouts.
 
-Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `pan` on one of the 4
-`BURNERS`), `sink` (a basin on the counter; faucet lever `faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge, push
-button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
-(wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects:
-`obj` (box, pick-place), `mug`, `plate` (the container of PickPlaceSinkToCounter). Beyond the slots (+y) stand the small appliances of `envs.appliances`: the kettle,
-the dishwasher, the stand mixer, the blender and its free `lid`, the toaster oven (door `to_door`), the pop-up `toaster`. At the other end
-stands the `fridge` (door `fridge_door`, hinge about z on its counter side; only its handle bar `FRIDGE_BAR`
-collides).
+Fixtures (body name: parts): `stove` (4 knobs `knob0..3` on hinges about z, a `pan` on one of the 4 `BURNERS`),
+`sink` (a basin on the counter; faucet lever `faucet_handle`, hinge about z), `microwave` (door `mw_door` hinge,
+push button `mw_button` slide), `coffee` (tray + receptacle site `coffee_site`), `prep` (bare counter), `cabinet`
+(wall cabinet over the prep slot; door `cab_door` hinge), `drawer` (under the counter, slide). Free objects: `obj`
+(box, pick-place), `mug`, `plate` (the container of PickPlaceSinkToCounter and PickPlaceToasterToCounter). Beyond
+the slots (+y) stand the small appliances of `envs.appliances`: the kettle, the dishwasher, the stand mixer, the
+blender and its free `lid`, the toaster oven (door `to_door`), the pop-up `toaster`. At the other end stands the
+`fridge` (door `fridge_door`, hinge about z on its counter side; only its handle bar `FRIDGE_BAR` collides).
 """
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ PLATE_PARK = (0.88, 3.30)  # where the plate waits when a task does not use it: 
 
 def _room(b: Builder) -> str:
     b.palette["floor"] = "floor"
-    g = ['<geom name="floor" type="plane" size="4 4 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
+    g = ['<geom name="floor" type="plane" size="5 5 0.1" pos="0 0 0" ' + collision.STATIC + "/>",
          b.box((WALL_X, FRIDGE[1][0] - 0.1, 0), (WALL_X + 0.05, appliances.POPUP_Y[1] + 0.1, 2.4), "wall"),
          *counter_run(b, -1.5, 1.5, collision.STATIC)]
     return "\n".join(g)

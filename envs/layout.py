@@ -7,7 +7,8 @@
   light_diffuse, cam_pos / cam_quat (scene camera jitter);
 - layout: what tasks need to know — `slot` int32 [5] (slot index of each counter fixture in
   kitchen_mjcf.COUNTER_FIXTURES order), `fixture_y` f32 [5] (m), `drawer_y`, `cabinet_y` (m), `pan_burner`
-  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy`, `blender_xy`, `toaster_xy`, `popup_xy` (the pop-up toaster) f32 [2] (m).
+  int32 (index into kitchen_mjcf.BURNERS), `kettle_xy`, `mixer_xy`, `blender_xy`, `toaster_xy`, `popup_xy` (the
+  pop-up toaster) f32 [2] (m).
 The wall cabinet always hangs over the prep slot; the drawer sits under a random slot; the pan stands on a
 random burner; the kettle stands anywhere in `appliances.KETTLE_XY` on the side counter, the stand mixer anywhere
 in `appliances.MIXER_XY` on the counter beyond it, the blender anywhere in `appliances.BLENDER_XY` on the next one,

@@ -10,7 +10,8 @@ do not bias the placement). The ee target is a carrot at most STEP ahead (bounde
 load). During the lift the gripper pitches (about the finger axis) from down to `pitch` (rad).
 
 `BoxTask` is the base of the tasks that move the box `obj` with this expert (success = the task's
-`in_target` and the gripper far).
+`in_target` and the gripper far). `put_plate`, `plate_top` and `in_plate` are the plate's (the container's) pieces
+for PickPlaceSinkToCounter and PickPlaceToasterToCounter.
 
 goal layout used by the expert (f32 [8]): [0] gain, [1:4] initial object centre (m, world),
 [4] gripper yaw for the grasp (rad, world), [5:7] place xy for the object centre (m, world),
@@ -68,7 +69,8 @@ def bottom_z(ctx, d, info, body: str):
 
 def put_plate(ctx, qpos, xy):
     """qpos with the plate lying flat on a counter at xy [2] (m, world; 1 mm above it)."""
-    return base.set_free(qpos, ctx.ids.plate_q, jp.concatenate([xy, jp.array([km.COUNTER_Z + km.PLATE_HALF[2] + 0.001])]))
+    z = km.COUNTER_Z + km.PLATE_HALF[2] + 0.001
+    return base.set_free(qpos, ctx.ids.plate_q, jp.concatenate([xy, jp.array([z])]))
 
 
 def plate_top(ctx, d):
