@@ -67,10 +67,18 @@ def bottom_z(ctx, d, info, body: str):
     return jp.min(corners(d, ctx.ids.body[body], obj_half(ctx, info, body))[:, 2])
 
 
-def put_plate(ctx, qpos, xy):
-    """qpos with the plate lying flat on a counter at xy [2] (m, world; 1 mm above it)."""
+def middle_side(rng, slot_y):
+    """+1 or -1: the side (along y) of a counter slot at slot_y (m) that faces the middle of the counter (random for
+    the middle slot), where a task puts the second thing it needs (the stove's box, the sink's plate)."""
+    return jp.where(jp.abs(slot_y) > 0.9, -jp.sign(slot_y), jp.where(jax.random.bernoulli(rng), 1.0, -1.0))
+
+
+def put_plate(ctx, qpos, xy, rng):
+    """(qpos with the plate lying flat on a counter at xy [2] (m, world; 1 mm above it), the expert's place point
+    [2] for the box's centre: within 1 cm of the plate's centre)."""
     z = km.COUNTER_Z + km.PLATE_HALF[2] + 0.001
-    return base.set_free(qpos, ctx.ids.plate_q, jp.concatenate([xy, jp.array([z])]))
+    qpos = base.set_free(qpos, ctx.ids.plate_q, jp.concatenate([xy, jp.array([z])]))
+    return qpos, xy + base.uniform(rng, -0.01, 0.01, (2,))
 
 
 def plate_top(ctx, d):

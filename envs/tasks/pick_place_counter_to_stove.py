@@ -48,7 +48,7 @@ class PickPlaceCounterToStove(pick_place.BoxTask):
         k = jax.random.split(rng, 14)
         sy = layout["fixture_y"][km.COUNTER_FIXTURES.index("stove")]
         # The box goes on the side of the stove toward the middle (a random side for a middle slot).
-        side = jp.where(jp.abs(sy) > 0.9, -jp.sign(sy), jp.where(jax.random.bernoulli(k[0]), 1.0, -1.0))
+        side = pick_place.middle_side(k[0], sy)
         yaw = base.uniform(k[3], -0.06, 0.06)
         # For a pan on a rear burner (0.86 m in) the base stands 10 cm closer, under the counter's overhang (its
         # front is 0.13 m ahead of base x), so that the arm alone reaches it; closer in, the carry to a front

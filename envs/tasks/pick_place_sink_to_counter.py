@@ -37,7 +37,7 @@ class PickPlaceSinkToCounter(pick_place.BoxTask):
         k = jax.random.split(rng, 14)
         sy = layout["fixture_y"][km.COUNTER_FIXTURES.index("sink")]
         # The plate goes on the side of the sink toward the middle (a random side for a middle slot).
-        side = jp.where(jp.abs(sy) > 0.9, -jp.sign(sy), jp.where(jax.random.bernoulli(k[0]), 1.0, -1.0))
+        side = pick_place.middle_side(k[0], sy)
         yaw = base.uniform(k[3], -0.06, 0.06)
         qpos = base.place_robot(ctx, qpos0, base.uniform(k[1], 0.02, 0.06), sy + side * base.uniform(k[2], 0.10, 0.16),
                                 yaw, torso=0.15)
@@ -46,8 +46,7 @@ class PickPlaceSinkToCounter(pick_place.BoxTask):
         obj_yaw = base.uniform(k[7], -jp.pi, jp.pi)
         qpos = base.set_free(qpos, ctx.ids.obj_q, obj, obj_yaw)
         plate = jp.array([base.uniform(k[8], *PLATE_X), sy + side * base.uniform(k[9], *PLATE_DY)])
-        qpos = pick_place.put_plate(ctx, qpos, plate)
-        place = plate + base.uniform(k[10], -0.01, 0.01, (2,))
+        qpos, place = pick_place.put_plate(ctx, qpos, plate, k[10])
         goal = pick_place.make_goal(k[11], obj.at[2].set(FLOOR_Z + km.OBJ_HALF[2]), obj_yaw, yaw, place)
         return qpos, goal, jp.int32(0)
 

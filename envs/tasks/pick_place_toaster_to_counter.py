@@ -47,8 +47,7 @@ class PickPlaceToasterToCounter(pick_place.BoxTask):
         obj_yaw = quarter + base.uniform(k[7], -0.05, 0.05)
         qpos = base.set_free(qpos, ctx.ids.obj_q, obj, obj_yaw)
         plate = jp.array([base.uniform(k[8], *PLATE_X), txy[1] - base.uniform(k[9], *PLATE_DY)])
-        qpos = pick_place.put_plate(ctx, qpos, plate)
-        place = plate + base.uniform(k[10], -0.01, 0.01, (2,))
+        qpos, place = pick_place.put_plate(ctx, qpos, plate, k[10])
         goal = pick_place.make_goal(k[11], obj.at[2].set(FLOOR_Z + km.OBJ_HALF[2]), obj_yaw, yaw, place)
         return qpos, goal, jp.int32(0)
 
