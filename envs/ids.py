@@ -24,7 +24,7 @@ class Ids:
     obj_q: int             # qpos adr of obj free joint (pos 3 + quat 4)
     mug_q: int
     lid_q: int             # the blender lid's free joint
-    plate_q: int           # the plate's (PickPlaceSinkToCounter's container's) free joint
+    plate_q: int           # the plate's free joint (the container of the sink and toaster pick-place tasks)
     ctrl_base: np.ndarray  # actuator ids [4]
     ctrl_arm: np.ndarray   # [7]
     ctrl_finger: np.ndarray  # [2]
