@@ -29,8 +29,8 @@
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 # Budget: each refused start costs 90-180 s of the session's 30 min and a start ~1-6 min of held time; the
 # wheels + eval plan needs ~12 min after the start, so with less left run only the wheel-less step (infer).
-# With <= ~330 s left a start is refused outright ("too little device-machine time"; seen at 269, 299 and 329 s),
-# and that answer still costs 90 s.
+# With <= ~420 s left a start may be refused outright ("too little device-machine time"; seen at 269, 299, 329 and
+# 419 s), and that answer still costs 90-180 s.
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }

@@ -65,8 +65,9 @@ def default_impl() -> str:
     "warp" (MuJoCo Warp kernels; set the variable to opt in) runs every task's scripted expert 16/16 on the
     same seeds as the JAX impl since the env re-poses Warp's static geoms per world (CPU, 2026-12-17:
     ``DEM_JAX_MJX_IMPL=warp python -m envs.expert_eval --seeds 16 --batch 8``: the tasks of that day; the six added
-    since, on the kitchen of 2026-12-20, 16/16 each too). It stays opt-in until it has
-    been timed against the JAX impl on a GPU with correct contact buffers (docs/performance.md).
+    since, on the kitchen of 2026-12-20, 16/16 each too, and the two pick-and-place tasks of 2026-12-21 on theirs).
+    It stays opt-in until it has been timed against the JAX impl on a GPU with correct contact buffers
+    (docs/performance.md).
     """
     impl = os.environ.get("DEM_JAX_MJX_IMPL", "") or "jax"
     if impl not in ("jax", "warp"):
