@@ -214,3 +214,13 @@ class BoxTask(base.Task):
     def expert(self, ctx, d, info, rng):
         return expert(ctx, d, info, rng, "obj", self.place_z, self.carry_z, self.pitch, jp.asarray(self.retreat),
                       self.in_target(ctx, d, info))
+
+
+class PlateTask(BoxTask):
+    """A `BoxTask` whose target is the plate (PickPlaceSinkToCounter, PickPlaceToasterToCounter): `in_target` is
+    `in_plate`; the box is released with its centre 5 cm over the plate floor's top (its bottom ~1.5 cm above it)."""
+
+    place_z = PLATE_TOP + 0.05
+
+    def in_target(self, ctx, d, info):
+        return in_plate(ctx, d, info)

@@ -19,7 +19,6 @@ from envs.tasks import base, pick_place
 
 FLOOR_Z = km.COUNTER_Z + km.SINK_FLOOR          # basin floor top (m, world)
 CARRY_Z = km.COUNTER_Z + km.SINK_WALL + 0.08    # box centre while carrying: its bottom ~4 cm over the walls (m)
-PLACE_Z = pick_place.PLATE_TOP + 0.05           # box centre at release (m): bottom ~1.5 cm above the plate
 RETREAT = (-0.30, 0.0, 0.12)
 BOX_X = (0.66, 0.78)                            # box centre ranges in the basin, sink frame (m) ...
 BOX_Y = (-0.14, -0.06)                          # ... 6+ cm from every wall
@@ -27,10 +26,10 @@ PLATE_X = (0.47, 0.49)                          # plate centre x (m): clear of a
 PLATE_DY = (0.32, 0.36)                         # plate centre's distance from the sink's centre along y (m)
 
 
-class PickPlaceSinkToCounter(pick_place.BoxTask):
+class PickPlaceSinkToCounter(pick_place.PlateTask):
     name = "PickPlaceSinkToCounter"
     horizon = 900
-    place_z, carry_z, retreat = PLACE_Z, CARRY_Z, RETREAT
+    carry_z, retreat = CARRY_Z, RETREAT
     templates = ("Pick the box from the sink and place it in the container on the counter.",)
 
     def init(self, ctx, rng, layout, qpos0):
@@ -49,6 +48,3 @@ class PickPlaceSinkToCounter(pick_place.BoxTask):
         qpos, place = pick_place.put_plate(ctx, qpos, plate, k[10])
         goal = pick_place.make_goal(k[11], obj.at[2].set(FLOOR_Z + km.OBJ_HALF[2]), obj_yaw, yaw, place)
         return qpos, goal, jp.int32(0)
-
-    def in_target(self, ctx, d, info):
-        return pick_place.in_plate(ctx, d, info)

@@ -21,16 +21,15 @@ from envs.tasks import base, pick_place
 
 FLOOR_Z = km.COUNTER_Z + ap.POPUP_FLOOR       # slot floor top (m, world)
 CARRY_Z = km.COUNTER_Z + ap.POPUP_TOP + 0.08  # box centre while carrying: its bottom ~4 cm over the toaster (m)
-PLACE_Z = pick_place.PLATE_TOP + 0.05         # box centre at release (m): bottom ~1.5 cm above the plate
 RETREAT = (-0.30, 0.0, 0.12)
 PLATE_X = (0.48, 0.52)                        # plate centre x (m)
 PLATE_DY = (0.26, 0.30)                       # plate centre's distance from the toaster's along -y (m)
 
 
-class PickPlaceToasterToCounter(pick_place.BoxTask):
+class PickPlaceToasterToCounter(pick_place.PlateTask):
     name = "PickPlaceToasterToCounter"
     horizon = 600
-    place_z, carry_z, retreat = PLACE_Z, CARRY_Z, RETREAT
+    carry_z, retreat = CARRY_Z, RETREAT
     templates = ("Place the toasted item on a plate.",)
 
     def init(self, ctx, rng, layout, qpos0):
@@ -50,6 +49,3 @@ class PickPlaceToasterToCounter(pick_place.BoxTask):
         qpos, place = pick_place.put_plate(ctx, qpos, plate, k[10])
         goal = pick_place.make_goal(k[11], obj.at[2].set(FLOOR_Z + km.OBJ_HALF[2]), obj_yaw, yaw, place)
         return qpos, goal, jp.int32(0)
-
-    def in_target(self, ctx, d, info):
-        return pick_place.in_plate(ctx, d, info)
