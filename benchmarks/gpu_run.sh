@@ -34,8 +34,12 @@
 export PYTHONPATH=$PWD/.gpu/site:/tmp/site:$PYTHONPATH PYTHONUNBUFFERED=1 DEM_JAX_CACHE=/root/xla_cache
 mkdir -p /root/work /root/whl
 say() { echo "=== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
-run() {  # Warp's "Module ... (compiled)" lines stay: they show a kernel build (the first use on a machine)
-  say "$*"; ( "$@" ) 2>&1 | grep --line-buffered -v "overflow\|warn_overflow\|^Module .*(cached)" \
+run() {  # Warp's "Module ... (compiled)" lines stay: they show a kernel build (the first use on a machine).
+  # Warp's repeated warnings (contact "overflow": dropped contacts, the run is not valid; "solver iterations
+  # limit reached") print 3 times each, then a count at the end: before 2026-12-21 overflow lines were dropped.
+  say "$*"; ( "$@" ) 2>&1 | awk '/\(cached\)$/ && /^Module / {next}
+    /overflow|iterations limit/ {k = /overflow/ ? "overflow" : "solver iterations limit"; if (++n[k] > 3) next}
+    {print; fflush()} END {for (k in n) print "=== " n[k] " line(s) of Warp warning: " k}' \
     | tee -a "$OUT/log.txt"; return "${PIPESTATUS[0]}"; }
 step=$1; group=$2
 bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, outputs in /root/work/NAME

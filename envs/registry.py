@@ -66,8 +66,9 @@ def default_impl() -> str:
     same seeds as the JAX impl since the env re-poses Warp's static geoms per world (CPU, 2026-12-17:
     ``DEM_JAX_MJX_IMPL=warp python -m envs.expert_eval --seeds 16 --batch 8``: the tasks of that day; the six added
     since, on the kitchen of 2026-12-20, 16/16 each too, and the two pick-and-place tasks of 2026-12-21 on theirs).
-    It stays opt-in until it has been timed against the JAX impl on a GPU with correct contact buffers
-    (docs/performance.md).
+    On an NVIDIA H200 (2026-12-21, ``envs.bench``, OpenDrawer) it ran 1.29x the JAX impl's control steps/s at
+    1024 worlds with both cameras and 3.4x physics-only at 4096 worlds (docs/performance.md, run H). It stays
+    opt-in until an evaluation and a demonstration run have used it on a GPU.
     """
     impl = os.environ.get("DEM_JAX_MJX_IMPL", "") or "jax"
     if impl not in ("jax", "warp"):
