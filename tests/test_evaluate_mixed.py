@@ -33,6 +33,8 @@ def test_one_program_evaluates_every_task_with_its_own_instructions(tmp_path):
     r = evaluate("expert", tasks=TASKS, episodes=3, num_envs=2, resolution=16, max_steps=40, time_policy=False,
                  log=None, one_program=True, video_dir=tmp_path, video_episodes=1)
     assert r["config"]["one_program"] is True and list(r["tasks"]) == TASKS
+    # the set-up (env build, the reset's compile, instructions) split evenly over the tasks, apart from the compile
+    assert r["tasks"][TASKS[0]]["setup_s"] == r["tasks"][TASKS[1]]["setup_s"] > 0
     para = load_paraphrases()
     seeds = []
     for task in TASKS:

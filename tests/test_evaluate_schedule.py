@@ -2,6 +2,7 @@
 out; evaluate(shared_programs=True): one env and one compile for all tasks, each reset on the task at hand (with a
 cache whose envs and rollouts only record what the runner asks of them, so no MJX program is built)."""
 import threading
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -43,8 +44,9 @@ class _Rollout:
 class _Cache:
     """EvalCache's interface: env / policy / rollout per task, each recording into ``events``."""
 
-    def __init__(self):
+    def __init__(self, first_reset_s=0.0):
         self.events, self.lock, self.rollouts, self.options = [], threading.Lock(), {}, {}
+        self.first_reset_s = first_reset_s  # the first reset sleeps this long (as a reset's compile would)
 
     def env(self, task, num_worlds, resolution, seed_offset, render):
         """One task's env, or (a tuple of names) the env they share: reset(key, task_ids) on a task of it."""
@@ -54,6 +56,8 @@ class _Cache:
         def reset(key, task_ids=None):
             tid = 0 if task_ids is None else int(task_ids[0])
             assert task_ids is None or np.asarray(task_ids).tolist() == [tid] * num_worlds
+            if not any(e[0] == "reset" for e in self.events):
+                time.sleep(self.first_reset_s)
             self.events.append(("reset", group[tid]))
             return group[tid]
 
@@ -111,6 +115,11 @@ def test_shared_programs_compile_once_for_all_tasks(workers):
     # the one compile is the first task's; the others compiled nothing
     assert [res["tasks"][t]["compile_s"] for t in TASKS] == [0.25, 0.0, 0.0, 0.0]
     assert [res["tasks"][t]["policy_compile_s"] for t in TASKS] == [0.125, 0.0, 0.0, 0.0]
+    # set-up (env, reset, instructions of batch 0) is timed per task apart from the compile: the first reset's
+    # "compile" lands in the first task's setup_s
+    slow = runner.evaluate("zero", tasks=TASKS[:2], episodes=2, num_envs=2, resolution=16, cache=_Cache(0.3),
+                           log=None, compile_workers=workers)
+    assert slow["tasks"][TASKS[0]]["setup_s"] >= 0.3 and slow["tasks"][TASKS[1]]["setup_s"] >= 0.0
     # a single task keeps its own env
     one = runner.evaluate("zero", tasks=TASKS[:1], episodes=2, num_envs=2, resolution=16, cache=_Cache(), log=None)
     assert not one["config"]["shared_programs"]

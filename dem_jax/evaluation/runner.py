@@ -138,7 +138,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       progress: a tqdm bar (stderr) over all episodes, updated per batch, naming the task and whether it is
         compiling or rolling out; ``log`` lines are then written above it.
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
-    stderr, mean_length, policy_ms_median/mean, compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
+    stderr, mean_length, policy_ms_median/mean, setup_s (env, reset + instructions of batch 0: the compiles of the
+    reset and the language encoder in the first task), compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
     per-episode seeds, instructions, success, length, its videos), ``categories``, ``average``, ``totals``
     (``done`` tasks' times included, except in ``elapsed_s``), ``videos``.
     """
@@ -222,6 +223,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
             if ahead:  # a window of `ahead` tasks: this one and the next ones lowered, compiling meanwhile
                 lower_ahead(i + ahead)
             bar.phase(task, "building the env")
+            t_set = time.perf_counter()
             env, pol, p, ro = setup(task)
             succ, length, seeds, texts, slots, lat, wall, steps, compile_s = [], [], [], [], [], [], 0.0, 0, 0.0
             task_videos: list[str] = []
@@ -229,6 +231,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 state0, (instr, slot), lang, k_roll = first.pop(task) if b == 0 and task in first else \
                     batch_inputs(env, pol, task, b)
                 if b == 0:
+                    setup_s = time.perf_counter() - t_set  # env (first task), reset, instructions + their encoding
                     bar.phase(task, "compiling")
                     fresh = task in pending or not ro.compiled  # shared programs: 0 s after the first task
                     compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
@@ -251,7 +254,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                                          batches, ro.replan)
             per_task[task]["videos"] = task_videos
             # of compile_s: the shared policy call's compile (split loop, the first task that needs it)
-            per_task[task]["policy_compile_s"] = float(policy_s)
+            per_task[task].update(policy_compile_s=float(policy_s), setup_s=setup_s)
             _log_entry(log, label, task, per_task[task])
             if on_task is not None:
                 on_task(task, per_task[task])
@@ -343,7 +346,7 @@ def _log_entry(log, label: str, task: str, entry: dict) -> None:
 def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset, params,
                  video_dir, k_video, time_policy, cache, render, label, log, bar) -> dict:
     """``evaluate(one_program=True)``: T tasks x n worlds in one mixed env; world w does task w mod T."""
-    t_n = len(names)
+    t_n, t_set = len(names), time.perf_counter()
     env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
     env = cache.env(*env_key)
     pol = cache.policy(policy, env_key, env)
@@ -367,6 +370,7 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
         lang = pol.encode(instr) if pol.encode is not None else {}
         k_roll = jax.random.PRNGKey(seed + 2 * b + 1)
         if b == 0:
+            setup_s = time.perf_counter() - t_set  # env, reset, instructions + their encoding
             bar.phase(f"{t_n} tasks", "compiling")
             compile_s = ro.compile(p, state0, lang, k_roll)
         bar.phase(f"{t_n} tasks", f"batch {b + 1}/{math.ceil(episodes / n)}")
@@ -391,6 +395,6 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
         r = res[task]
         per_task[task] = _task_entry(task, r["succ"], r["length"], r["seeds"], r["texts"], r["slots"], lat,
                                      compile_s / t_n, wall / t_n, steps // t_n, n, math.ceil(episodes / n), ro.replan)
-        per_task[task]["videos"] = r["videos"]
+        per_task[task].update(videos=r["videos"], setup_s=setup_s / t_n)
         _log_entry(log, label, task, per_task[task])
     return per_task
