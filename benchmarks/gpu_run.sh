@@ -14,9 +14,10 @@
 #   wheels N  copy a wheel group only
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
-#             cameras: OpenDrawer alone, then all tasks, one program per task (EVAL_WORKERS compiles at once, 1;
-#             EVAL_TIMEOUT s, in the background 1500: the job outlives its call, polls fetch eval_tasks.tgz;
-#             EVAL_ONE_PROGRAM=1: the tasks in one program)
+#             cameras: OpenDrawer alone (EVAL_ALONE=0: skipped), then all tasks with shared programs (run H: 9.1
+#             min; EVAL_PER_TASK=1: a program per task, EVAL_WORKERS compiles at once; EVAL_ONE_PROGRAM=1: the
+#             tasks in one program; DEM_JAX_MJX_IMPL=warp: Warp physics), EVAL_TIMEOUT s (in the background
+#             1500: the job outlives its call, polls fetch eval_tasks.tgz), then the 8-step cold / warm pair
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only, JAX then Warp impl
 #             (SIM_TIMEOUT: seconds per run, 250)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.

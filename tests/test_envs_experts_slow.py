@@ -16,10 +16,14 @@ def test_expert_success_200_seeds(task):
 
 @pytest.mark.slow
 def test_random_actions_rarely_succeed():
-    """Uniform random actions over a full horizon succeed on <= 2/16 worlds of every task (16 worlds each).
+    """Uniform random actions over a full horizon succeed on <= 3/16 worlds of every task (16 worlds each).
 
-    A guard against success predicates that flailing meets often, not a fine measurement: measured random rates
-    are 0-3 % (96 microwave episodes: 3 wins, random base drift parking the gripper on the button; faucet 1/32).
+    A guard against success predicates that flailing meets often (CloseFridge's whole-panel door: 8/16), not a
+    fine measurement: measured random rates are 0-6 % (TurnOnElectricKettle 11/192 = 5.7 %, two 96-world samples
+    of 3 and 8, the fingers sweeping the lever down; microwave 3/96, random base drift parking the gripper on the
+    button; faucet 1/32). At 5.7 % a 16-world sample reaches 4 wins with probability 1.1 % (3 wins: 5.9 %, and
+    the 18-task kitchen's sample had 3: the limit was 2 until 2026-12-21); a predicate met at 30 % fails 75 %
+    of the time, at 50 % 99 %.
     The tasks run as one mixed env (16 worlds each, one compile: ~28 min on a 2-core CPU against ~48 min for an
     env per task); each task's wins are read at its own horizon.
     """
@@ -44,4 +48,4 @@ def test_random_actions_rarely_succeed():
             if env.task_horizons[ti] == step:
                 wins[t] = int(np.asarray(s.metrics["success_ever"])[task_of == ti].sum())
     assert sorted(wins) == names
-    assert all(n <= 2 for n in wins.values()), wins
+    assert all(n <= 3 for n in wins.values()), wins
