@@ -138,8 +138,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       progress: a tqdm bar (stderr) over all episodes, updated per batch, naming the task and whether it is
         compiling or rolling out; ``log`` lines are then written above it.
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
-    stderr, mean_length, policy_ms_median/mean, setup_s (env, reset + instructions of batch 0: the compiles of the
-    reset and the language encoder in the first task), compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
+    stderr, mean_length, policy_ms_median/mean, setup_s (env, batch 0's reset + instructions, with their compiles;
+    not in it when lowered ahead), compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
     per-episode seeds, instructions, success, length, its videos), ``categories``, ``average``, ``totals``
     (``done`` tasks' times included, except in ``elapsed_s``), ``videos``.
     """
