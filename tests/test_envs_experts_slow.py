@@ -21,9 +21,9 @@ def test_random_actions_rarely_succeed():
     A guard against success predicates that flailing meets often (CloseFridge's whole-panel door: 8/16), not a
     fine measurement: measured random rates are 0-6 % (TurnOnElectricKettle 11/192 = 5.7 %, two 96-world samples
     of 3 and 8, the fingers sweeping the lever down; microwave 3/96, random base drift parking the gripper on the
-    button; faucet 1/32). At 5.7 % a 16-world sample reaches 4 wins with probability 1.1 % (3 wins: 5.9 %, and
-    the 18-task kitchen's sample had 3: the limit was 2 until 2026-12-21); a predicate met at 30 % fails 75 %
-    of the time, at 50 % 99 %.
+    button; faucet 1/32). At 5.7 % a 16-world sample reaches 4 or more wins with probability 1.1 % (3 or more:
+    5.9 %; the 18-task kitchen's sample had 3, and the limit was 2 until 2026-12-21); a predicate met at 30 %
+    fails 75 % of the time, at 50 % 99 %.
     The tasks run as one mixed env (16 worlds each, one compile: ~28 min on a 2-core CPU against ~48 min for an
     env per task); each task's wins are read at its own horizon.
     """
