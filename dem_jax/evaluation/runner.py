@@ -231,7 +231,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 state0, (instr, slot), lang, k_roll = first.pop(task) if b == 0 and task in first else \
                     batch_inputs(env, pol, task, b)
                 if b == 0:
-                    setup_s = time.perf_counter() - t_set  # env (first task), reset, instructions + their encoding
+                    setup_s = time.perf_counter() - t_set  # env build (once per env), reset, instructions + encoding
                     bar.phase(task, "compiling")
                     fresh = task in pending or not ro.compiled  # shared programs: 0 s after the first task
                     compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
