@@ -12,7 +12,9 @@ episodes.jsonl) and the task name in ``annotation.human.task_name``.
 
 ``--workers N`` collects N tasks at once in threads (each task its own env, compiled programs and
 dataset; the same episodes as one at a time): the per-task XLA compiles, which dominate short runs
-on a GPU, then overlap each other and the other tasks' rollouts.
+on a GPU, then overlap each other and the other tasks' rollouts. On a GPU the envs are then built one
+at a time and Warp captures no CUDA graphs (``graph_mode="none"``, envs/render.py): with captures,
+threads failed ("Warp CUDA error 901", H100, 2026-12-21).
 
 Resumable: a re-run continues from the episodes already committed; batch numbers (hence seeds)
 continue from meta/collect.json and the stored episodes, so no episode is repeated. Finished tasks
@@ -243,10 +245,19 @@ def main(argv=None) -> int:
     names = args.tasks
     t0 = time.time()
     stop = threading.Event()
+    # Several threads on one GPU: Warp must not capture CUDA graphs (a capture fails when another thread
+    # launches work meanwhile: "Warp CUDA error 901", H100, 2026-12-21), so its kernels launch one by one.
+    graph_mode = "none" if args.workers > 1 and jax.default_backend() == "gpu" else None
+    # Envs are built one at a time: a render context's creation enters Warp's ScopedDevice, which sets a
+    # process-wide default device. (The failure seen with 8 threads on an H200, a context built on the CPU,
+    # outlived this lock alone; envs.render names the device now, and with both 9 tasks ran clean.)
+    build_lock = threading.Lock()
 
     def one(i_task):
         i, task = i_task
-        env = envs.make(task, num_worlds=args.num_worlds, resolution=args.resolution, render=True)
+        with build_lock:
+            env = envs.make(task, num_worlds=args.num_worlds, resolution=args.resolution, render=True,
+                            graph_mode=graph_mode)
         try:  # envs.expert(env) shares the env's model and world count; the contract takes a name
             expert = envs.expert(env)
         except (TypeError, ValueError, KeyError):

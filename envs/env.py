@@ -20,7 +20,7 @@ from mujoco import mjx
 
 from envs import ik, kitchen_mjcf, layout, robot
 from envs import ids as ids_mod
-from envs.render import Renderer
+from envs.render import Renderer, warp_graph_mode
 
 POS_SCALE, ROT_SCALE = 0.05, 0.5
 BASE_SCALE = np.array([1.0, 1.0, 1.5, 0.2], np.float32)
@@ -51,9 +51,11 @@ class KitchenEnv:
 
     def __init__(self, tasks: Sequence, num_worlds: int = 16, resolution: int = 64,
                  render: bool = True, seed_offset: int = 0, impl: str = "jax",
-                 timestep: float = 0.01, substeps: int = 5, horizon: int | None = None):
+                 timestep: float = 0.01, substeps: int = 5, horizon: int | None = None,
+                 graph_mode: str | None = None):
         if impl not in ("jax", "warp"):
             raise ValueError(f"impl must be 'jax' or 'warp', got {impl!r}")
+        gm = warp_graph_mode(graph_mode)
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
         if abs(timestep * substeps - 0.05) > 1e-9:
@@ -72,7 +74,9 @@ class KitchenEnv:
         self.task_horizons = np.asarray([self.horizon if len(self.tasks) == 1 else min(t.horizon, self.horizon)
                                          for t in self.tasks], np.int32)
         self.task_id = 0 if len(self.tasks) == 1 else None
-        self.mx = mjx.put_model(self.mjm, impl=impl)
+        # graph_mode: Warp's CUDA-graph capture (envs.render.warp_graph_mode); None = MJX's default
+        self.mx = mjx.put_model(self.mjm, impl=impl,
+                                **({"graph_mode": gm} if impl == "warp" and gm is not None else {}))
         if impl == "warp":
             # MuJoCo Warp sizes its contact / constraint buffers from naconmax (contacts of all worlds
             # together) / njmax (constraint rows per world); past them it drops contacts with "overflow"
@@ -81,7 +85,7 @@ class KitchenEnv:
             self.warp_sizes = dict(naconmax=WARP_CONTACT_FACTOR * int(d0._impl.contact.dist.shape[0]) * num_worlds,
                                    njmax=WARP_CONTACT_FACTOR * int(d0._impl.efc_J.shape[0]))
             self._static_geoms = _static_geoms(self.mjm)
-        self.renderer = Renderer(self.mjm, num_worlds, resolution) if render else None
+        self.renderer = Renderer(self.mjm, num_worlds, resolution, graph_mode) if render else None
         self.reset = jax.jit(self._reset)
         self.step = jax.jit(self._step)
         self.step_physics = jax.jit(lambda s, a: self._step(s, a, render=False))

@@ -80,7 +80,7 @@ def default_config(task_name: str) -> dict:
     """Default `make` overrides for a task (all keys can be overridden)."""
     t = _task(task_name)
     return dict(num_worlds=16, resolution=64, render=True, seed_offset=0, impl=default_impl(),
-                timestep=0.01, substeps=5, horizon=t.horizon)
+                timestep=0.01, substeps=5, horizon=t.horizon, graph_mode=None)
 
 
 def make(task_name, **overrides) -> KitchenEnv:

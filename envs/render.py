@@ -27,18 +27,44 @@ RETIRED_KEPT = 2
 _retired: collections.deque = collections.deque(maxlen=RETIRED_KEPT)
 
 
-class Renderer:
-    """Renders uint8 RGB [N, 2, H, W, 3] of cameras (scene, wrist) for N worlds."""
+def warp_graph_mode(name: str | None):
+    """Warp's CUDA-graph capture mode for ``name`` (None: MJX's default, Warp captures on a GPU).
 
-    def __init__(self, mjm: mujoco.MjModel, num_worlds: int, resolution: int):
+    ``"none"`` launches Warp's kernels without capturing a graph. Use it where several threads run
+    programs on one GPU at once (``envs.collect --workers N``): a capture in one thread fails when
+    another launches work meanwhile ("Warp CUDA error 901 ... during capture", seen on an H100,
+    2026-12-21). Other names: ``"jax"`` (XLA captures), ``"warp"``, ``"warp_staged"``.
+    """
+    if name is None:
+        return None
+    from mujoco.mjx.warp import types as warp_types
+    try:
+        return getattr(warp_types.GraphMode, name.upper())
+    except AttributeError:
+        raise ValueError(f"graph_mode must be one of none, jax, warp, warp_staged or None; got {name!r}") from None
+
+
+class Renderer:
+    """Renders uint8 RGB [N, 2, H, W, 3] of cameras (scene, wrist) for N worlds.
+
+    graph_mode: Warp's CUDA-graph capture (see :func:`warp_graph_mode`); None = MJX's default.
+    """
+
+    def __init__(self, mjm: mujoco.MjModel, num_worlds: int, resolution: int, graph_mode: str | None = None):
         if num_worlds < 1 or resolution < 8:
             raise ValueError(f"need num_worlds >= 1 and resolution >= 8, got {num_worlds}, "
                              f"{resolution}")
         self.mjm = mjm
         self.n = num_worlds
         self.res = resolution
-        self.mw = mjx.put_model(mjm, impl="warp")
+        gm = warp_graph_mode(graph_mode)
+        self.mw = mjx.put_model(mjm, impl="warp", **({"graph_mode": gm} if gm is not None else {}))
+        # The device is named: with devices=None Warp reads its process-wide default device, which another thread
+        # may hold elsewhere meanwhile (envs.collect --workers 8 on an H200, 2026-12-21: a context built for the
+        # CPU, "'NoneType' object has no attribute 'wp_compile_cpp'").
+        dev = jax.devices()[0]
         self.rc = mjx.create_render_context(
+            devices=[f"cuda:{dev.local_hardware_id or 0}"] if dev.platform == "gpu" else None,
             mjm=mjm, nworld=num_worlds, cam_res=(resolution, resolution), use_textures=False,
             use_shadows=False, render_rgb=True, render_depth=False, enabled_geom_groups=[0, 1],
             background_color=(0.6, 0.7, 0.8, 1.0))

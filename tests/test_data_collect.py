@@ -1,5 +1,6 @@
 """envs.collect against a tiny fake env honouring the `envs` contract (docs/interfaces.md)."""
 import json
+import time
 from dataclasses import dataclass, field
 
 import jax
@@ -154,11 +155,15 @@ def test_cli_runs_all_tasks_of_the_registry(tmp_path, monkeypatch, capsys):
         collect.main(["--tasks", "NoSuchTask", "--out", str(tmp_path)])
 
 
-def _fake_registry(monkeypatch, fail=None):
+def _fake_registry(monkeypatch, fail=None, builds=None):
     monkeypatch.setattr(envs, "TASKS", {"OpenDrawer": object, "CloseFridge": object, "OpenCabinet": object},
                         raising=False)
 
     def make(task, **kw):
+        if builds is not None:   # (task, graph_mode, start, end) of each build
+            t0 = time.monotonic()
+            time.sleep(0.05)
+            builds.append((task, kw.get("graph_mode"), t0, time.monotonic()))
         if task == fail:
             raise RuntimeError(f"{task} failed to build")
         return FakeEnv(kw["num_worlds"], kw["resolution"])
@@ -274,3 +279,19 @@ def test_training_on_collected_data_records_its_kitchen(tmp_path):
                                                                       env.kit.fingerprint}}
     finally:
         source.close()
+
+
+@pytest.mark.parametrize("backend,workers,mode", [("gpu", 3, "none"), ("gpu", 1, None), ("cpu", 3, None)])
+def test_workers_on_a_gpu_build_uncaptured_envs_one_at_a_time(tmp_path, monkeypatch, capsys, backend, workers,
+                                                               mode):
+    """Threads on a GPU: Warp must not capture CUDA graphs (a capture failed while another thread launched
+    work, H100) and envs are built one at a time (a build enters Warp's process-wide ScopedDevice)."""
+    builds = []
+    _fake_registry(monkeypatch, builds=builds)
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    assert collect.main(["--tasks", "all", "--episodes", "2", "--resolution", "16", "--num-worlds", "4",
+                         "--out", str(tmp_path), "--workers", str(workers)]) == 0
+    assert sorted(b[0] for b in builds) == ["CloseFridge", "OpenCabinet", "OpenDrawer"]
+    assert {b[1] for b in builds} == {mode}
+    spans = sorted(b[2:] for b in builds)
+    assert all(end <= start for (_, end), (start, _) in zip(spans, spans[1:]))  # no two builds overlap

@@ -313,3 +313,20 @@ def test_warp_impl_places_static_geoms_at_each_worlds_layout(monkeypatch):
     for s_w, s_r in ((s_warp, s_ref), (warp.step_physics(s_warp, zero), ref.step_physics(s_ref, zero))):
         np.testing.assert_allclose(s_w.data.geom_xpos, s_r.data.geom_xpos, atol=1e-4)
         np.testing.assert_allclose(s_w.data.geom_xmat, s_r.data.geom_xmat, atol=1e-4)
+
+
+def test_graph_mode_names_and_an_uncaptured_renderer_draws_the_same(env, state0):
+    """`graph_mode="none"` (collection in several threads on a GPU: no Warp graph capture) renders the same
+    pixels as MJX's default mode; names map onto Warp's enum, and an unknown one is refused."""
+    from envs.render import Renderer, warp_graph_mode
+    from mujoco.mjx.warp import types as warp_types
+    assert warp_graph_mode(None) is None
+    assert warp_graph_mode("none") == warp_types.GraphMode.NONE
+    assert warp_graph_mode("WARP_staged") == warp_types.GraphMode.WARP_STAGED
+    with pytest.raises(ValueError, match="graph_mode must be one of"):
+        warp_graph_mode("cuda_graph")
+    fields = jax.tree.map(lambda x: x[:2], state0.info["fields"])
+    d = state0.data
+    poses = [x[:2] for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat)]
+    img = np.asarray(jax.jit(Renderer(env.mjm, 2, env.resolution, graph_mode="none"))(fields, *poses))
+    np.testing.assert_array_equal(img, np.asarray(state0.obs["images"][:2]))
