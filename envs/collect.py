@@ -56,7 +56,7 @@ def auto_pix_fmt(resolution: int) -> str:
 
 def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: int, seed: int,
                   max_keep: int, on_commit=None, on_step=None,
-                  patience: float = 2.0) -> tuple[int, int]:
+                  patience: float = 2.0, timing: dict | None = None) -> tuple[int, int]:
     """Roll out one batch of ``env.num_worlds``-style worlds; commit up to ``max_keep`` successes.
 
     Args:
@@ -66,6 +66,8 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
         patience: once at most a quarter of the worlds is still running and the step exceeds
             ``patience`` x the longest episode kept in this batch, the stragglers are dropped
             (they would mostly fail at the horizon); 0 runs every world to the horizon.
+        timing: if given, ``timing["sim_s"]`` / ``["record_s"]`` grow by the seconds spent in the expert and
+            env calls with their results' transfer to the host, and in recording (video encoding, commits).
     Returns (worlds rolled out, episodes committed).
     """
     import jax
@@ -81,6 +83,7 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
     kept, longest = 0, 0
     try:
         for t in range(int(env.horizon)):
+            t_sim = time.perf_counter()
             action = act(state, jax.random.fold_in(act_key, t))
             images = np.asarray(state.obs["images"])
             vec = np.asarray(state.obs["state"], np.float32)
@@ -89,6 +92,7 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
             success = np.asarray(state.metrics["success"]).astype(bool)
             done = np.asarray(state.done).astype(bool)
             reward = np.asarray(state.reward, np.float32)
+            t_rec = time.perf_counter()
             for i in np.flatnonzero(active):
                 recs[i].add({cams[0]: images[i, 0], cams[1]: images[i, 1], STATE_KEY: vec[i],
                              ACTION_KEY: action_np[i], "next.reward": reward[i],
@@ -107,6 +111,9 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
                 elif success[i] or done[i]:
                     recs[i].discard()
                     active[i] = False
+            if timing is not None:
+                timing["sim_s"] = timing.get("sim_s", 0.0) + t_rec - t_sim
+                timing["record_s"] = timing.get("record_s", 0.0) + time.perf_counter() - t_rec
             if on_step:
                 on_step(t, int(active.sum()))
             if not active.any() or kept >= max_keep:
@@ -159,7 +166,9 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
     ``stop`` (set by another thread) ends the task after the batch in flight; ``position`` is the
     progress bar's line when several tasks run at once.
 
-    Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min"}.
+    Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min", "sim_s",
+    "record_s"}: ``sim_s`` the seconds in the expert / env calls (compiles included) and their results' transfer,
+    ``record_s`` in recording the episodes (video encoding, commits); the rest is set-up and finalising.
     """
     import jax
 
@@ -181,7 +190,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
     start_eps, t0 = writer.num_episodes, time.time()
     bar = _progress(episodes, min(start_eps, episodes), task, position) if progress else None
     base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
-    batches = 0
+    batches, timing = 0, {"sim_s": 0.0, "record_s": 0.0}
     try:
         while (writer.num_episodes < episodes and (max_batches is None or batches < max_batches)
                and not (stop is not None and stop.is_set())):
@@ -189,7 +198,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                                     next_batch, seed, episodes - writer.num_episodes,
                                     on_commit=bar.update if bar else None,
                                     on_step=_step_hook(bar, next_batch, env.horizon),
-                                    patience=patience)
+                                    patience=patience, timing=timing)
             worlds += n
             next_batch += 1
             batches += 1
@@ -206,7 +215,8 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
     seconds = time.time() - t0
     new = writer.num_episodes - start_eps
     return {"task": task, "episodes": writer.num_episodes, "new_episodes": new, "worlds": worlds,
-            "seconds": round(seconds, 2), "episodes_per_min": round(60.0 * new / max(seconds, 1e-9), 2)}
+            "seconds": round(seconds, 2), "episodes_per_min": round(60.0 * new / max(seconds, 1e-9), 2),
+            "sim_s": round(timing["sim_s"], 2), "record_s": round(timing["record_s"], 2)}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -283,7 +293,8 @@ def main(argv=None) -> int:
     total = sum(s["new_episodes"] for s in summaries)
     wall = time.time() - t0
     print(json.dumps({"new_episodes": total, "seconds": round(wall, 1), "workers": args.workers,
-                      "episodes_per_min": round(60 * total / max(wall, 1e-9), 2)}))
+                      "episodes_per_min": round(60 * total / max(wall, 1e-9), 2),
+                      **{k: round(sum(s[k] for s in summaries), 1) for k in ("sim_s", "record_s")}}))
     return 0
 
 

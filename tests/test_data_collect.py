@@ -76,6 +76,7 @@ def test_collect_keeps_successes_and_resumes_without_duplicates(tmp_path):
                               seed=0, progress=False)
     root = tmp_path / "OpenDrawer"
     assert s1["episodes"] == 5 and s1["new_episodes"] == 5 and s1["worlds"] >= 5
+    assert s1["record_s"] > 0 and s1["sim_s"] >= 0 and s1["sim_s"] + s1["record_s"] <= s1["seconds"] + 0.01
     ds = LeRobotDataset(root)
     ds.validate(videos=True)
     train = load_paraphrases()["OpenDrawer"]
@@ -188,6 +189,7 @@ def test_workers_collect_the_same_episodes_as_one_at_a_time(tmp_path, monkeypatc
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert sorted(x["task"] for x in lines[:3]) == ["CloseFridge", "OpenCabinet", "OpenDrawer"]
     assert lines[-1]["new_episodes"] == 15 and lines[-1]["workers"] == 3
+    assert lines[-1]["record_s"] == pytest.approx(sum(x["record_s"] for x in lines[:3]), abs=0.2)
     for task in ("OpenDrawer", "CloseFridge", "OpenCabinet"):
         assert _dataset_rows(tmp_path / "one" / task) == _dataset_rows(tmp_path / "three" / task)
         one = LeRobotDataset(tmp_path / "one" / task)

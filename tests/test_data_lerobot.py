@@ -1,12 +1,15 @@
 """LeRobot v2.1 writer / reader: layout, bit-exact round trip, video fidelity, crash-safe resume."""
+import inspect
 import json
+import os
+import re
 
 import numpy as np
 import pytest
 
 from dem_jax.data import DatasetError, DatasetWriter, LeRobotDataset, kitchen_features, open_dataset
 from dem_jax.data.synthetic import synthetic_episode
-from dem_jax.data.video import decode_video, encode_video
+from dem_jax.data.video import VideoEncoder, decode_video, encode_video
 
 CAMS = ["observation.images.robot0_agentview_left", "observation.images.robot0_eye_in_hand"]
 
@@ -126,3 +129,27 @@ def test_writer_rejects_bad_steps(tmp_path):
     with pytest.raises(ValueError, match="'observation.state' has 15 values"):
         w.add_episode(ep, "t")
     assert w.num_episodes == 0
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="counts threads in /proc (Linux)")
+def test_encoders_start_no_threads_of_their_own(tmp_path):
+    """A collection keeps an encoder per world and camera open (256 for 128 worlds): each runs on the thread
+    that feeds it, where libx264's own choice (threads=0) starts ~1.5 x the cores' threads per encoder."""
+    def threads():
+        return int(re.search(r"Threads:\s+(\d+)", open("/proc/self/status").read()).group(1))
+
+    frame = np.zeros((256, 256, 3), np.uint8)   # libx264 caps its threads by the frame's height
+    added = {}
+    for n_threads in (1, 0, 1):   # the first round starts whatever else a first encoder starts
+        before = threads()
+        encs = [VideoEncoder(tmp_path / f"{n_threads}_{i}_{before}.mp4", 256, 256, threads=n_threads)
+                for i in range(4)]
+        for e in encs:
+            e.write(frame)
+            e.write(frame)
+        added[n_threads] = threads() - before
+        for e in encs:
+            e.close()
+    assert added[1] <= 0, added
+    assert added[0] >= 4 or (os.cpu_count() or 1) == 1, added   # the check itself can tell
+    assert inspect.signature(VideoEncoder).parameters["threads"].default == 1

@@ -27,11 +27,15 @@ class VideoEncoder:
     """Streaming H.264 MP4 writer: ``enc = VideoEncoder(path, h, w); enc.write(frame); enc.close()``.
 
     Frames are uint8 [H, W, 3] RGB; ``pix_fmt`` is "yuv420p" (the LeRobot / Kitchen-Demos default)
-    or "yuv444p" (no chroma subsampling: higher fidelity on small, saturated renders).
+    or "yuv444p" (no chroma subsampling: higher fidelity on small, saturated renders). ``threads``:
+    libx264's threads per encoder; 1 by default, since a collection keeps one encoder per world and
+    camera open at once (256 for 128 worlds), where libx264's own choice (0: 1.5 x the cores, each)
+    would start thousands of threads.
     """
 
     def __init__(self, path: str | os.PathLike, height: int, width: int, fps: float = 20.0,
-                 crf: int = DEFAULT_CRF, preset: str = "veryfast", pix_fmt: str = "yuv420p"):
+                 crf: int = DEFAULT_CRF, preset: str = "veryfast", pix_fmt: str = "yuv420p",
+                 threads: int = 1):
         if pix_fmt not in PIX_FMTS:
             raise ValueError(f"VideoEncoder: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
         if height % 2 or width % 2:
@@ -41,7 +45,7 @@ class VideoEncoder:
         self._container = av.open(str(path), mode="w", format="mp4")
         self._stream = self._container.add_stream("libx264", rate=rate)
         self._stream.width, self._stream.height, self._stream.pix_fmt = width, height, pix_fmt
-        self._stream.options = {"crf": str(crf), "preset": preset, "bf": "0", "g": "30"}
+        self._stream.options = {"crf": str(crf), "preset": preset, "bf": "0", "g": "30", "threads": str(threads)}
         self._stream.codec_context.time_base = Fraction(1, 1) / rate
 
     def write(self, frame: np.ndarray) -> None:
