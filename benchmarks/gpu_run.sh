@@ -12,7 +12,10 @@
 #   train 2   (all groups copied) batch 8/32/128 throughput (conv depthwise, packed) + a 2-step full-size
 #             train.py run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels N  copy a wheel group only
-#   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again)
+#   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again;
+#             DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 128; each task's summary splits sim_s / record_s)
+#   record    (after the wheels) benchmarks/collect_record.py: 8 tasks x 128 worlds of recording on the host's
+#             CPU alone, libx264 with its own thread count, then with one thread per encoder (the default)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
 #             cameras: OpenDrawer alone (EVAL_ALONE=0: skipped), then all tasks with shared programs (run H: 9.1
 #             min; EVAL_PER_TASK=1: a program per task, EVAL_WORKERS compiles at once; EVAL_ONE_PROGRAM=1: the
@@ -118,7 +121,10 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     python -c "import mujoco, warp, av, ml_collections, mujoco.mjx; print('wheels ok', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt"
     [ "${PIPESTATUS[0]}" = 0 ] || exit 1
     [ "$step" = install ] && exit 0
-    run timeout 570 python -m envs.collect --tasks all --episodes 100 --resolution 256 --num-worlds 128 --workers 8 --out /root/data ;;
+    run timeout 570 python -m envs.collect --tasks all --episodes "${DEMO_EPISODES:-100}" --resolution 256 \
+      --num-worlds "${DEMO_WORLDS:-128}" --workers 8 --out /root/data ;;
+  record)  # the host's recording cost alone (no simulator; needs the wheels installed): libx264 auto vs 1 thread
+    for th in 0 1; do run timeout 150 python benchmarks/collect_record.py --worlds 128 --tasks 8 --encoder-threads $th; done ;;
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"

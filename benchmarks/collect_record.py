@@ -1,0 +1,99 @@
+"""Host cost of recording demonstrations: `envs.collect.collect_task` on a zero-cost env, no simulator.
+
+The env returns precomputed frames (a moving gradient, both cameras) at once, so what is timed is what the
+collector does on the host per control step and world: video encoding (libx264), the per-world recorders,
+parquet and commits. Several tasks at once run in threads as `envs.collect --workers` does. Prints the wall
+time, ms per frame (one camera image) of wall time, and each task's `record_s` / `sim_s`.
+
+    python benchmarks/collect_record.py --worlds 64 --resolution 256 --tasks 2 --encoder-threads 1
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import tempfile
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+
+from dem_jax.argtypes import int_at_least
+from dem_jax.data import video, writer
+from envs import collect
+
+
+class FrameEnv:
+    """``worlds`` worlds; world i succeeds after 30 + i mod 20 control steps; images [N, 2, S, S, 3] uint8."""
+
+    control_dt = 0.05
+
+    def __init__(self, worlds: int, resolution: int, horizon: int = 60):
+        self.n, self.horizon = worlds, horizon
+        base = (np.add.outer(np.arange(resolution), np.arange(resolution)) % 256).astype(np.uint8)
+        self.frames = np.stack([np.stack([np.roll(base, t, 0), np.roll(base, 2 * t, 1), base], -1)
+                                for t in range(64)])
+        self.goal = 30 + np.arange(worlds) % 20
+
+    def _state(self, t: int):
+        done = np.full(self.n, t) >= self.goal
+        img = np.broadcast_to(self.frames[t % 64], (self.n, 2) + self.frames.shape[1:])
+        return SimpleNamespace(obs={"images": img, "state": np.zeros((self.n, 16), np.float32)},
+                               reward=done.astype(np.float32), done=done, metrics={"success": done},
+                               info={"step": t})
+
+    def reset(self, key):
+        return self._state(0)
+
+    def step(self, state, action):
+        return self._state(state.info["step"] + 1)
+
+    def instruction(self, state):
+        return ["open the drawer"] * self.n
+
+
+def frames_recorded(worlds: int, episodes: int) -> int:
+    """Camera images encoded for one task: each world until its success, both cameras."""
+    return int(2 * (30 + np.arange(worlds) % 20)[:episodes].sum())
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--worlds", type=int_at_least(1), default=64, help="worlds per task (one batch, all kept)")
+    p.add_argument("--resolution", type=int_at_least(16), default=256, help="camera resolution S (S x S, even)")
+    p.add_argument("--tasks", type=int_at_least(1), default=2, help="tasks recorded at once, one thread each")
+    p.add_argument("--encoder-threads", type=int_at_least(0), default=1,
+                   help="libx264 threads per encoder (0: libx264's own choice)")
+    a = p.parse_args(argv)
+    if a.resolution % 2:
+        p.error(f"--resolution must be even (H.264 4:2:0), got {a.resolution}")
+    return a
+
+
+def main(argv=None) -> None:
+    a = parse_args(argv)
+    writer.VideoEncoder = functools.partial(video.VideoEncoder, threads=a.encoder_threads)
+    act = lambda state, key: np.zeros((a.worlds, 12), np.float32)  # noqa: E731
+    out, summaries = tempfile.mkdtemp(prefix="collect_record_"), []
+
+    def one(j: int) -> None:
+        summaries.append(collect.collect_task("OpenDrawer", FrameEnv(a.worlds, a.resolution), act, f"{out}/{j}",
+                                              episodes=a.worlds, resolution=a.resolution, progress=False))
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=one, args=(j,)) for j in range(a.tasks)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    if len(summaries) != a.tasks:
+        raise SystemExit(f"{a.tasks - len(summaries)} task(s) failed (see above)")
+    frames = a.tasks * frames_recorded(a.worlds, a.worlds)
+    print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}: "
+          f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
+          f"record_s {[s['record_s'] for s in summaries]}, sim_s {[s['sim_s'] for s in summaries]}")
+
+
+if __name__ == "__main__":
+    main()
