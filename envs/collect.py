@@ -12,8 +12,8 @@ episodes.jsonl) and the task name in ``annotation.human.task_name``.
 
 ``--workers N`` collects N tasks at once in threads (each task its own env, compiled programs and
 dataset; the same episodes as one at a time): the per-task XLA compiles, which dominate short runs
-on a GPU, then overlap each other and the other tasks' rollouts. On a GPU the envs are then built one
-at a time and Warp captures no CUDA graphs (``graph_mode="none"``, envs/render.py): with captures,
+on a GPU, then overlap each other and the other tasks' rollouts. The envs are built one at a time,
+and on a GPU Warp captures no CUDA graphs there (``graph_mode="none"``, envs/render.py): with captures,
 threads failed ("Warp CUDA error 901", H100, 2026-12-21).
 
 Resumable: a re-run continues from the episodes already committed; batch numbers (hence seeds)
