@@ -8,7 +8,7 @@
 # Device calls (carry [".whl/pN", ".gpu"]; N = the wheel group this call brings):   bash benchmarks/gpu_run.sh STEP N
 #   infer 1   inference A/B of the ConvNeXt / packing variants (cached row), per-step row of the fastest,
 #             its profile + compiled HLO (QUICK=1: the cached A/B only; PROFILE=0: no profile; DSF=1: also the
-#             dynamic-slice-fusion row); no mujoco needed
+#             dynamic-slice-fusion row; NOTRITON=1: a row with cuBLAS instead of Triton GEMMs); no mujoco needed
 #   train 2   (all groups copied) batch 8/32/128 throughput (conv depthwise, packed) + a 2-step full-size
 #             train.py run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels N  copy a wheel group only
@@ -77,11 +77,17 @@ print(min(rows, key=lambda r: r["median_ms"])["variant"] if rows else "taps+pack
 PY
 )
     echo "$best" > /root/work/best.txt; say "fastest cached variant: $best"
-    # packed weights cost ~100 device copies per call (a cuBLAS operand sliced out of the buffer is copied
-    # first, run D's profile): XLA's dynamic-slice fusion lets the library call read the slice in place
+    # packed weights cost ~100 device copies per call (run D's profile; run D guessed cuBLAS operands sliced out
+    # of the buffer): XLA's dynamic-slice fusion lets a library call read its slice in place
     # (run E, 2026-12-19: no gain, so only with DSF=1)
     [ -n "$DSF" ] && XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_dynamic_slice_fusion=true" run timeout 150 python -m dem_jax.bench \
       latency --config full --rows cached --json "$OUT/lat_cached_dsf.json" --variants "$(echo taps+packed,$best | tr , "\n" | sort -u | paste -sd,)"
+    # run I's compiled HLO: the copies feed Triton GEMM fusions (126 of 129), which dynamic-slice fusion does not
+    # cover; NOTRITON=1: a process with cuBLAS GEMMs instead, which may read the packed slices in place
+    notriton="--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_dynamic_slice_fusion=true"
+    [ -n "$NOTRITON" ] && XLA_FLAGS="$XLA_FLAGS $notriton" run timeout 150 python -m dem_jax.bench latency \
+      --config full --rows cached --json "$OUT/lat_cached_notriton.json" \
+      --variants "$(echo taps+packed,$best | tr , "\n" | sort -u | paste -sd,)"
     [ -n "$QUICK" ] && exit 0  # QUICK=1: the cached A/B only
     run timeout 110 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
       --variants "$best"
