@@ -5,7 +5,7 @@ collector does on the host per control step and world: video encoding (libx264),
 parquet and commits. Several tasks at once run in threads as `envs.collect --workers` does. Prints the wall
 time, ms per frame (one camera image) of wall time, and each task's `record_s` / `sim_s`.
 
-    python benchmarks/collect_record.py --worlds 64 --resolution 256 --tasks 2 --encoder-threads 1
+    python benchmarks/collect_record.py --worlds 64 --resolution 256 --tasks 2 --encoder-threads 1 --encode-threads 2
 """
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import functools
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 
 import numpy as np
@@ -64,6 +65,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--tasks", type=int_at_least(1), default=2, help="tasks recorded at once, one thread each")
     p.add_argument("--encoder-threads", type=int_at_least(0), default=1,
                    help="libx264 threads per encoder (0: libx264's own choice)")
+    p.add_argument("--encode-threads", type=int_at_least(1), default=1,
+                   help="threads recording a step's worlds in parallel, shared by the tasks (envs.collect "
+                        "--encode-threads; 1: one world after another)")
     a = p.parse_args(argv)
     if a.resolution % 2:
         p.error(f"--resolution must be even (H.264 4:2:0), got {a.resolution}")
@@ -75,10 +79,12 @@ def main(argv=None) -> None:
     writer.VideoEncoder = functools.partial(video.VideoEncoder, threads=a.encoder_threads)
     act = lambda state, key: np.zeros((a.worlds, 12), np.float32)  # noqa: E731
     out, summaries = tempfile.mkdtemp(prefix="collect_record_"), []
+    pool = ThreadPoolExecutor(a.encode_threads) if a.encode_threads > 1 else None
 
     def one(j: int) -> None:
         summaries.append(collect.collect_task("OpenDrawer", FrameEnv(a.worlds, a.resolution), act, f"{out}/{j}",
-                                              episodes=a.worlds, resolution=a.resolution, progress=False))
+                                              episodes=a.worlds, resolution=a.resolution, progress=False,
+                                              encode_pool=pool))
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=one, args=(j,)) for j in range(a.tasks)]
@@ -87,10 +93,13 @@ def main(argv=None) -> None:
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
+    if pool is not None:
+        pool.shutdown()
     if len(summaries) != a.tasks:
         raise SystemExit(f"{a.tasks - len(summaries)} task(s) failed (see above)")
     frames = a.tasks * frames_recorded(a.worlds, a.worlds)
-    print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}: "
+    print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}, "
+          f"encode threads {a.encode_threads}: "
           f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
           f"record_s {[s['record_s'] for s in summaries]}, sim_s {[s['sim_s'] for s in summaries]}")
 

@@ -14,7 +14,9 @@ episodes.jsonl) and the task name in ``annotation.human.task_name``.
 dataset; the same episodes as one at a time): the per-task XLA compiles, which dominate short runs
 on a GPU, then overlap each other and the other tasks' rollouts. The envs are built one at a time,
 and on a GPU Warp captures no CUDA graphs there (``graph_mode="none"``, envs/render.py): with captures,
-threads failed ("Warp CUDA error 901", H100, 2026-12-21).
+threads failed ("Warp CUDA error 901", H100, 2026-12-21). ``--encode-threads`` (default: one per
+core) records the worlds' frames of each step in parallel, in one pool shared by the tasks: a task's
+worlds each have their own encoders, so the files are the same as one world after another.
 
 Resumable: a re-run continues from the episodes already committed; batch numbers (hence seeds)
 continue from meta/collect.json and the stored episodes, so no episode is repeated. Finished tasks
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -56,7 +59,7 @@ def auto_pix_fmt(resolution: int) -> str:
 
 def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: int, seed: int,
                   max_keep: int, on_commit=None, on_step=None,
-                  patience: float = 2.0, timing: dict | None = None) -> tuple[int, int]:
+                  patience: float = 2.0, timing: dict | None = None, encode_pool=None) -> tuple[int, int]:
     """Roll out one batch of ``env.num_worlds``-style worlds; commit up to ``max_keep`` successes.
 
     Args:
@@ -68,6 +71,9 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
             (they would mostly fail at the horizon); 0 runs every world to the horizon.
         timing: if given, ``timing["sim_s"]`` / ``["record_s"]`` grow by the seconds spent in the expert and
             env calls with their results' transfer to the host, and in recording (video encoding, commits).
+        encode_pool: an executor (``concurrent.futures``) that records the worlds' frames of a step in parallel
+            (each world has its own encoders, so its frames stay in order; PyAV releases the GIL while encoding);
+            None: one world after another. Commits stay in world order on the calling thread either way.
     Returns (worlds rolled out, episodes committed).
     """
     import jax
@@ -93,10 +99,18 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
             done = np.asarray(state.done).astype(bool)
             reward = np.asarray(state.reward, np.float32)
             t_rec = time.perf_counter()
-            for i in np.flatnonzero(active):
+            running = np.flatnonzero(active)
+
+            def add(i):
                 recs[i].add({cams[0]: images[i, 0], cams[1]: images[i, 1], STATE_KEY: vec[i],
                              ACTION_KEY: action_np[i], "next.reward": reward[i],
                              "next.done": bool(done[i] or success[i])})
+            if encode_pool is None:
+                for i in running:
+                    add(i)
+            else:
+                list(encode_pool.map(add, running))
+            for i in running:
                 if success[i] and kept < max_keep:
                     rng = np.random.default_rng([seed, batch, i])
                     phrase_id, text = paraphrases.instruction(rng, "train", env_texts[i])
@@ -160,11 +174,12 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                  seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto",
                  max_batches: int | None = None, progress: bool = True,
                  patience: float = 2.0, stop: threading.Event | None = None,
-                 position: int | None = None) -> dict:
+                 position: int | None = None, encode_pool=None) -> dict:
     """Collect ``task`` into ``<out>/<task>`` until it holds ``episodes`` episodes (resumable).
 
     ``stop`` (set by another thread) ends the task after the batch in flight; ``position`` is the
-    progress bar's line when several tasks run at once.
+    progress bar's line when several tasks run at once; ``encode_pool`` records a step's worlds in parallel
+    (:func:`rollout_batch`; the same files as without).
 
     Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min", "sim_s",
     "record_s"}: ``sim_s`` the seconds in the expert / env calls (compiles included) and their results' transfer,
@@ -198,7 +213,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                                     next_batch, seed, episodes - writer.num_episodes,
                                     on_commit=bar.update if bar else None,
                                     on_step=_step_hook(bar, next_batch, env.horizon),
-                                    patience=patience, timing=timing)
+                                    patience=patience, timing=timing, encode_pool=encode_pool)
             worlds += n
             next_batch += 1
             batches += 1
@@ -240,6 +255,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "factor x the batch's longest kept episode (0: run all to the horizon)")
     p.add_argument("--workers", type=int_at_least(1), default=1,
                    help="tasks collected at once in threads (their compiles overlap; same episodes)")
+    p.add_argument("--encode-threads", type=int_at_least(0), default=0,
+                   help="threads recording the worlds' frames of a step in parallel, shared by all tasks "
+                        "(0: one per CPU core; 1: one world after another; the same files either way)")
     args = p.parse_args(argv)
     import envs
     args.tasks = parsed_tasks(p, args.tasks, envs.TASKS)
@@ -262,6 +280,10 @@ def main(argv=None) -> int:
     # process-wide default device. (The failure seen with 8 threads on an H200, a context built on the CPU,
     # outlived this lock alone; envs.render names the device now, and with both 9 tasks ran clean.)
     build_lock = threading.Lock()
+    # One pool records every task's worlds: a task thread alone encoded its 2 x num_worlds frames per step
+    # one after another (PyAV releases the GIL while encoding, so they can run on all cores).
+    n_encode = args.encode_threads or os.cpu_count() or 1
+    encode_pool = ThreadPoolExecutor(max_workers=n_encode, thread_name_prefix="encode") if n_encode > 1 else None
 
     def one(i_task):
         i, task = i_task
@@ -276,23 +298,28 @@ def main(argv=None) -> int:
                                seed=args.seed, task_id=list(envs.TASKS).index(task), crf=args.crf,
                                pix_fmt=args.pix_fmt, max_batches=args.max_batches,
                                patience=args.patience, stop=stop,
-                               position=i if args.workers > 1 else None)
+                               position=i if args.workers > 1 else None, encode_pool=encode_pool)
         print(json.dumps(summary), flush=True)
         return summary
 
-    if args.workers == 1:
-        summaries = [one(x) for x in enumerate(names)]
-    else:
-        pool = ThreadPoolExecutor(max_workers=min(args.workers, len(names)))
-        futures = [pool.submit(one, x) for x in enumerate(names)]
-        try:
-            summaries = [f.result() for f in futures]
-        finally:  # an error or Ctrl-C: the other tasks stop after their batch in flight (resumable)
-            stop.set()
-            pool.shutdown(wait=True, cancel_futures=True)
+    try:
+        if args.workers == 1:
+            summaries = [one(x) for x in enumerate(names)]
+        else:
+            pool = ThreadPoolExecutor(max_workers=min(args.workers, len(names)))
+            futures = [pool.submit(one, x) for x in enumerate(names)]
+            try:
+                summaries = [f.result() for f in futures]
+            finally:  # an error or Ctrl-C: the other tasks stop after their batch in flight (resumable)
+                stop.set()
+                pool.shutdown(wait=True, cancel_futures=True)
+    finally:
+        if encode_pool is not None:
+            encode_pool.shutdown(wait=True)
     total = sum(s["new_episodes"] for s in summaries)
     wall = time.time() - t0
     print(json.dumps({"new_episodes": total, "seconds": round(wall, 1), "workers": args.workers,
+                      "encode_threads": n_encode,
                       "episodes_per_min": round(60 * total / max(wall, 1e-9), 2),
                       **{k: round(sum(s[k] for s in summaries), 1) for k in ("sim_s", "record_s")}}))
     return 0

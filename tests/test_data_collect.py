@@ -297,3 +297,23 @@ def test_workers_on_a_gpu_build_uncaptured_envs_one_at_a_time(tmp_path, monkeypa
     assert {b[1] for b in builds} == {mode}
     spans = sorted(b[2:] for b in builds)
     assert all(end <= start for (_, end), (start, _) in zip(spans, spans[1:]))  # no two builds overlap
+
+
+def test_an_encode_pool_writes_the_same_files(tmp_path):
+    """Recording a step's worlds in parallel (``encode_pool``) gives the same episodes, videos and tables as one
+    world after another: each world has its own encoders, and commits stay in world order."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def files(root):
+        return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+                if p.is_file() and p.suffix in (".mp4", ".parquet", ".jsonl")}
+
+    collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "serial", episodes=8,
+                         resolution=16, progress=False)
+    with ThreadPoolExecutor(3) as pool:
+        s = collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "pool", episodes=8,
+                                 resolution=16, progress=False, encode_pool=pool)
+    assert s["episodes"] == 8
+    serial, pooled = files(tmp_path / "serial" / "OpenDrawer"), files(tmp_path / "pool" / "OpenDrawer")
+    assert sum(k.endswith(".mp4") for k in serial) == 16 and serial.keys() == pooled.keys()
+    assert [k for k in serial if serial[k] != pooled[k]] == []
