@@ -74,9 +74,8 @@ class KitchenEnv:
         self.task_horizons = np.asarray([self.horizon if len(self.tasks) == 1 else min(t.horizon, self.horizon)
                                          for t in self.tasks], np.int32)
         self.task_id = 0 if len(self.tasks) == 1 else None
-        # graph_mode: Warp's CUDA-graph capture (envs.render.warp_graph_mode); None = MJX's default
-        self.mx = mjx.put_model(self.mjm, impl=impl,
-                                **({"graph_mode": gm} if impl == "warp" and gm is not None else {}))
+        # graph_mode: Warp's CUDA-graph capture (envs.render.warp_graph_mode); None = MJX's default (JAX ignores it)
+        self.mx = mjx.put_model(self.mjm, impl=impl, graph_mode=gm)
         if impl == "warp":
             # MuJoCo Warp sizes its contact / constraint buffers from naconmax (contacts of all worlds
             # together) / njmax (constraint rows per world); past them it drops contacts with "overflow"

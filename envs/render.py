@@ -57,8 +57,7 @@ class Renderer:
         self.mjm = mjm
         self.n = num_worlds
         self.res = resolution
-        gm = warp_graph_mode(graph_mode)
-        self.mw = mjx.put_model(mjm, impl="warp", **({"graph_mode": gm} if gm is not None else {}))
+        self.mw = mjx.put_model(mjm, impl="warp", graph_mode=warp_graph_mode(graph_mode))  # None: MJX's default
         # The device is named: with devices=None Warp reads its process-wide default device, which another thread
         # may hold elsewhere meanwhile (envs.collect --workers 8 on an H200, 2026-12-21: a context built for the
         # CPU, "'NoneType' object has no attribute 'wp_compile_cpp'").
