@@ -276,9 +276,10 @@ def main(argv=None) -> int:
     # Several threads on one GPU: Warp must not capture CUDA graphs (a capture fails when another thread
     # launches work meanwhile: "Warp CUDA error 901", H100, 2026-12-21), so its kernels launch one by one.
     graph_mode = "none" if args.workers > 1 and jax.default_backend() == "gpu" else None
-    # Envs are built one at a time: a render context's creation enters Warp's ScopedDevice, which sets a
-    # process-wide default device. (The failure seen with 8 threads on an H200, a context built on the CPU,
-    # outlived this lock alone; envs.render names the device now, and with both 9 tasks ran clean.)
+    # Envs are built one at a time. What keeps the threads' Warp device scopes apart is envs.render's
+    # WARP_DEVICE_LOCK, held by builds and by the traces of a first step alike: this lock alone, around the builds,
+    # did not (H200, 2026-12-22: a build met another thread's trace, "Mesh points and indices must live on the
+    # same device", after 14 of 18 tasks).
     build_lock = threading.Lock()
     # One pool records every task's worlds: a task thread alone encoded its 2 x num_worlds frames per step
     # one after another (PyAV releases the GIL while encoding, so they can run on all cores).

@@ -20,7 +20,7 @@ from mujoco import mjx
 
 from envs import ik, kitchen_mjcf, layout, robot
 from envs import ids as ids_mod
-from envs.render import Renderer, warp_graph_mode
+from envs.render import WARP_DEVICE_LOCK, Renderer, warp_graph_mode
 
 POS_SCALE, ROT_SCALE = 0.05, 0.5
 BASE_SCALE = np.array([1.0, 1.0, 1.5, 0.2], np.float32)
@@ -75,7 +75,8 @@ class KitchenEnv:
                                          for t in self.tasks], np.int32)
         self.task_id = 0 if len(self.tasks) == 1 else None
         # graph_mode: Warp's CUDA-graph capture (envs.render.warp_graph_mode); None = MJX's default (JAX ignores it)
-        self.mx = mjx.put_model(self.mjm, impl=impl, graph_mode=gm)
+        with WARP_DEVICE_LOCK:  # impl="warp" enters Warp's process-wide ScopedDevice (envs.render)
+            self.mx = mjx.put_model(self.mjm, impl=impl, graph_mode=gm)
         if impl == "warp":
             # MuJoCo Warp sizes its contact / constraint buffers from naconmax (contacts of all worlds
             # together) / njmax (constraint rows per world); past them it drops contacts with "overflow"
@@ -134,7 +135,11 @@ class KitchenEnv:
         k_lay, k_task = jax.random.split(rng)
         fields, lay = layout.sample(k_lay, self.mjm, self.kit.geom_palette, self.ids)
         m = self._model(fields)
-        d = mjx.make_data(m) if self.impl == "jax" else mjx.make_data(self.mjm, impl="warp", **self.warp_sizes)
+        if self.impl == "jax":
+            d = mjx.make_data(m)
+        else:
+            with WARP_DEVICE_LOCK:  # traced, maybe while another thread builds an env
+                d = mjx.make_data(self.mjm, impl="warp", **self.warp_sizes)
         qpos, goal, instr = self._task_switch(tid, "init", k_task, lay, jp.asarray(self.mjm.qpos0))
         ids = self.ids
         ctrl = jp.zeros(self.mjm.nu).at[ids.ctrl_base].set(qpos[ids.base_q])

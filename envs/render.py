@@ -9,6 +9,7 @@ fields (geom_rgba, geom_size, lights). Camera 0 = scene (robot-mounted), camera 
 from __future__ import annotations
 
 import collections
+import threading
 import weakref
 
 import jax
@@ -25,6 +26,14 @@ RENDER_FIELDS = ("geom_rgba", "geom_size", "light_diffuse")
 #: alive until RETIRED_KEPT newer ones have been dropped.
 RETIRED_KEPT = 2
 _retired: collections.deque = collections.deque(maxlen=RETIRED_KEPT)
+
+#: Held around every MJX call that enters Warp's ``ScopedDevice``: ``put_model`` / ``make_data`` with
+#: ``impl="warp"`` (the CPU), ``create_render_context`` (the named device). The scope sets ONE process-wide
+#: default device, so threads that enter it at once (``envs.collect --workers``: one thread building a render
+#: context while another traces its first step) place one array of a build on the CPU and the next on the GPU
+#: ("Mesh points and indices must live on the same device", H200, 2026-12-22), and a scope that exits out of
+#: order leaves the default on the wrong device for good. Re-entrant: an env build holds it around its Renderer's.
+WARP_DEVICE_LOCK = threading.RLock()
 
 
 def warp_graph_mode(name: str | None):
@@ -57,22 +66,24 @@ class Renderer:
         self.mjm = mjm
         self.n = num_worlds
         self.res = resolution
-        self.mw = mjx.put_model(mjm, impl="warp", graph_mode=warp_graph_mode(graph_mode))  # None: MJX's default
         # The device is named: with devices=None Warp reads its process-wide default device, which another thread
         # may hold elsewhere meanwhile (envs.collect --workers 8 on an H200, 2026-12-21: a context built for the
         # CPU, "'NoneType' object has no attribute 'wp_compile_cpp'").
         dev = jax.devices()[0]
-        self.rc = mjx.create_render_context(
-            devices=[f"cuda:{dev.local_hardware_id or 0}"] if dev.platform == "gpu" else None,
-            mjm=mjm, nworld=num_worlds, cam_res=(resolution, resolution), use_textures=False,
-            use_shadows=False, render_rgb=True, render_depth=False, enabled_geom_groups=[0, 1],
-            background_color=(0.6, 0.7, 0.8, 1.0))
+        devices = [f"cuda:{dev.local_hardware_id or 0}"] if dev.platform == "gpu" else None
+        with WARP_DEVICE_LOCK:
+            self.mw = mjx.put_model(mjm, impl="warp", graph_mode=warp_graph_mode(graph_mode))  # None: MJX default
+            self.rc = mjx.create_render_context(
+                devices=devices, mjm=mjm, nworld=num_worlds, cam_res=(resolution, resolution), use_textures=False,
+                use_shadows=False, render_rgb=True, render_depth=False, enabled_geom_groups=[0, 1],
+                background_color=(0.6, 0.7, 0.8, 1.0))
         weakref.finalize(self, _retired.append, self.rc)
 
     def _warp_data(self):
         mjm = self.mjm
-        return jax.vmap(lambda _: mjx.make_data(mjm, impl="warp", naconmax=1, njmax=1))(
-            jp.arange(self.n))
+        with WARP_DEVICE_LOCK:  # at trace time, maybe while another thread builds a render context
+            return jax.vmap(lambda _: mjx.make_data(mjm, impl="warp", naconmax=1, njmax=1))(
+                jp.arange(self.n))
 
     def __call__(self, fields: dict, geom_xpos, geom_xmat, cam_xpos, cam_xmat) -> jp.ndarray:
         """fields: per-world model fields (layout.FIELDS, leading axis N); poses [N, ...] from

@@ -3,6 +3,9 @@
 The mixed-task env `env` (one world per task, 32 px; tests/conftest.py) is compiled once per test session and
 shared with tests/test_envs_appliances.py.
 """
+import sys
+import threading
+
 import numpy as np
 import pytest
 
@@ -330,3 +333,42 @@ def test_graph_mode_names_and_an_uncaptured_renderer_draws_the_same(env, state0)
     poses = [x[:2] for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat)]
     img = np.asarray(jax.jit(Renderer(env.mjm, 2, env.resolution, graph_mode="none"))(fields, *poses))
     np.testing.assert_array_equal(img, np.asarray(state0.obs["images"][:2]))
+
+
+def test_warp_device_scopes_are_entered_under_the_lock(env, state0, monkeypatch):
+    """Each Warp ``ScopedDevice`` that MJX enters for us (render model + context, the per-step Warp Data traced in a
+    render, a Warp-physics env's model and reset Data) holds envs.render.WARP_DEVICE_LOCK: the scope sets one
+    process-wide default device, and collector threads entering it at once put one array of a render context on
+    the CPU and the next on the GPU (H200, 2026-12-22)."""
+    import warp
+    from envs.render import WARP_DEVICE_LOCK, Renderer
+
+    def held_elsewhere() -> bool:  # probed from another thread: the caller's own hold is re-entrant
+        free = []
+
+        def probe():
+            free.append(WARP_DEVICE_LOCK.acquire(blocking=False))
+            if free[0]:
+                WARP_DEVICE_LOCK.release()
+        t = threading.Thread(target=probe)
+        t.start()
+        t.join()
+        return not free[0]
+
+    entries = []
+
+    class Recorded(warp.ScopedDevice):
+        def __init__(self, device):
+            # not Warp's FFI callback running an earlier render on the CPU: its CUDA path enters no scope
+            if sys._getframe(1).f_code.co_name != "ffi_callback":
+                entries.append((str(device), held_elsewhere()))
+            super().__init__(device)
+
+    monkeypatch.setattr(warp, "ScopedDevice", Recorded)
+    fields = jax.tree.map(lambda x: x[:2], state0.info["fields"])
+    d = state0.data
+    poses = [x[:2] for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat)]
+    jax.eval_shape(Renderer(env.mjm, 2, env.resolution), fields, *poses)   # built, then traced
+    jax.eval_shape(envs.make("OpenDrawer", num_worlds=2, render=False, impl="warp").reset, jax.random.PRNGKey(0))
+    assert len(entries) >= 5, entries
+    assert all(held for _, held in entries), entries
