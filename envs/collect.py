@@ -277,9 +277,9 @@ def main(argv=None) -> int:
     # launches work meanwhile: "Warp CUDA error 901", H100, 2026-12-21), so its kernels launch one by one.
     graph_mode = "none" if args.workers > 1 and jax.default_backend() == "gpu" else None
     # Envs are built one at a time. What keeps the threads' Warp device scopes apart is envs.render's
-    # WARP_DEVICE_LOCK, held by builds and by the traces of a first step alike: this lock alone, around the builds,
-    # did not (H200, 2026-12-22: a build met another thread's trace, "Mesh points and indices must live on the
-    # same device", after 14 of 18 tasks).
+    # WARP_DEVICE_LOCK, held by builds and by the traces of a first step alike: with this lock alone, around the
+    # builds, a build failed after 14 of 18 tasks (H200, 2026-12-22: "Mesh points and indices must live on the
+    # same device", likely another thread's trace flipping Warp's default device mid-build).
     build_lock = threading.Lock()
     # One pool records every task's worlds: a task thread alone encoded its 2 x num_worlds frames per step
     # one after another (PyAV releases the GIL while encoding, so they can run on all cores).
