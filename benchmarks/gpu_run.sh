@@ -107,7 +107,9 @@ PY
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
     copy_repo && EVAL_TIMEOUT=${EVAL_TIMEOUT:-1500} bg eval eval; poll eval $((${DEADLINE:-570} - SECONDS)) ;;
   e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> one-program evaluation
-    run python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False
+    # A failure before the first checkpoint (runs I and J: the collection) gets one retry; the datasets resume.
+    t="python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False"
+    run $t || compgen -G "/root/mid/checkpoints/[0-9]*" > /dev/null || run $t
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
     run timeout 900 python evaluate.py --checkpoint /root/mid --tasks all --episodes 100 --num-envs 100 --resolution 128 --videos 1 --one-program --out /root/mid/eval
     cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;
