@@ -68,6 +68,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--encode-threads", type=int_at_least(1), default=1,
                    help="threads recording a step's worlds in parallel, shared by the tasks (envs.collect "
                         "--encode-threads; 1: one world after another)")
+    p.add_argument("--preset", default="veryfast", choices=video.PRESETS,
+                   help="libx264 speed preset (envs.collect --preset)")
     a = p.parse_args(argv)
     if a.resolution % 2:
         p.error(f"--resolution must be even (H.264 4:2:0), got {a.resolution}")
@@ -84,7 +86,7 @@ def main(argv=None) -> None:
     def one(j: int) -> None:
         summaries.append(collect.collect_task("OpenDrawer", FrameEnv(a.worlds, a.resolution), act, f"{out}/{j}",
                                               episodes=a.worlds, resolution=a.resolution, progress=False,
-                                              encode_pool=pool))
+                                              encode_pool=pool, preset=a.preset))
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=one, args=(j,)) for j in range(a.tasks)]
@@ -99,7 +101,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"{a.tasks - len(summaries)} task(s) failed (see above)")
     frames = a.tasks * frames_recorded(a.worlds, a.worlds)
     print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}, "
-          f"encode threads {a.encode_threads}: "
+          f"encode threads {a.encode_threads}, preset {a.preset}: "
           f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
           f"record_s {[s['record_s'] for s in summaries]}, sim_s {[s['sim_s'] for s in summaries]}")
 

@@ -42,6 +42,7 @@ from dem_jax.argtypes import float_at_least, int_at_least, parsed_tasks
 from dem_jax.data.errors import DatasetError
 from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
 from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
+from dem_jax.data.video import PRESETS
 from dem_jax.data.writer import DatasetWriter, kitchen_features
 from envs.paraphrases import load_paraphrases
 
@@ -171,7 +172,7 @@ def _check_kitchen(state_path: Path, recorded: str | None, kitchen: str | None, 
 
 
 def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution: int,
-                 seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto",
+                 seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
                  max_batches: int | None = None, progress: bool = True,
                  patience: float = 2.0, stop: threading.Event | None = None,
                  position: int | None = None, encode_pool=None) -> dict:
@@ -192,7 +193,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
         pix_fmt = auto_pix_fmt(resolution)
     fps = 1.0 / float(getattr(env, "control_dt", 0.05))
     writer = DatasetWriter(root, kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt), fps=fps,
-                           crf=crf)
+                           crf=crf, preset=preset)
     state_path = root / "meta" / "collect.json"
     saved = read_json(state_path) if state_path.is_file() else {}
     next_batch = max([int(saved.get("next_batch", 0))] +
@@ -246,6 +247,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--crf", type=int_at_least(0, 51), default=10,
                    help="H.264 constant rate factor, 0-51 (lower = better)")
+    p.add_argument("--preset", default="veryfast", choices=PRESETS,
+                   help="libx264 speed preset: ultrafast records a 256^2 render in 35-50%% less host time and "
+                        "decodes faster, in ~1.9x the bytes (docs/data.md)")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
                    help="auto: yuv444p below 128 px (chroma subsampling costs small renders "
                         "~5 dB PSNR), else yuv420p (the Kitchen-Demos format; 2x faster decode)")
@@ -297,7 +301,7 @@ def main(argv=None) -> int:
             expert = envs.expert(task)
         summary = collect_task(task, env, jax.jit(expert.act), args.out, args.episodes, args.resolution,
                                seed=args.seed, task_id=list(envs.TASKS).index(task), crf=args.crf,
-                               pix_fmt=args.pix_fmt, max_batches=args.max_batches,
+                               pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
                                patience=args.patience, stop=stop,
                                position=i if args.workers > 1 else None, encode_pool=encode_pool)
         print(json.dumps(summary), flush=True)

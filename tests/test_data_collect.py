@@ -317,3 +317,22 @@ def test_an_encode_pool_writes_the_same_files(tmp_path):
     serial, pooled = files(tmp_path / "serial" / "OpenDrawer"), files(tmp_path / "pool" / "OpenDrawer")
     assert sum(k.endswith(".mp4") for k in serial) == 16 and serial.keys() == pooled.keys()
     assert [k for k in serial if serial[k] != pooled[k]] == []
+
+
+def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatch, capsys):
+    """``--preset`` is libx264's speed preset of every recorded video (x264 writes its settings into the stream:
+    ultrafast turns CABAC off, veryfast keeps it); an unknown preset is refused by argparse and VideoEncoder."""
+    from dem_jax.data.video import VideoEncoder
+    _fake_registry(monkeypatch)
+    for preset in ("ultrafast", "veryfast"):
+        assert collect.main(["--tasks", "OpenDrawer", "--episodes", "2", "--out", str(tmp_path / preset),
+                             "--resolution", "16", "--num-worlds", "4", "--preset", preset]) == 0
+        videos = sorted((tmp_path / preset / "OpenDrawer").rglob("*.mp4"))
+        assert len(videos) == 4
+        want = b"cabac=0" if preset == "ultrafast" else b"cabac=1"
+        assert all(want in v.read_bytes() for v in videos), preset
+    with pytest.raises(SystemExit):
+        collect.main(["--tasks", "OpenDrawer", "--out", str(tmp_path), "--preset", "warp9"])
+    assert "invalid choice: 'warp9'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="preset must be one of libx264's"):
+        VideoEncoder(tmp_path / "x.mp4", 16, 16, preset="warp9")

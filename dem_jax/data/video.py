@@ -17,6 +17,9 @@ from dem_jax.data.errors import DatasetError
 
 DEFAULT_CRF = 10
 PIX_FMTS = ("yuv420p", "yuv444p")
+#: libx264's speed presets, fastest first. "veryfast" is the default; "ultrafast" records a 256^2 render in 35-50 %
+#: less host time and decodes faster, in ~1.9x the bytes at the same crf (docs/data.md, `--preset`).
+PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow", "placebo")
 _TO_YUV = Interpolation.AREA | Interpolation.ACCURATE_RND | Interpolation.FULL_CHR_H_INP
 # yuv -> rgb: the fastest conversion that keeps the PSNR of the accurate one (measured).
 _TO_RGB = {"yuv420p": Interpolation.FAST_BILINEAR}
@@ -38,6 +41,8 @@ class VideoEncoder:
                  threads: int = 1):
         if pix_fmt not in PIX_FMTS:
             raise ValueError(f"VideoEncoder: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
+        if preset not in PRESETS:
+            raise ValueError(f"VideoEncoder: preset must be one of libx264's {PRESETS}, got {preset!r}")
         if height % 2 or width % 2:
             raise ValueError(f"VideoEncoder: H and W must be even, got {height}x{width}")
         self.shape, self.pix_fmt, self.count = (height, width, 3), pix_fmt, 0

@@ -99,7 +99,7 @@ class EpisodeRecorder:
         self.tmp.mkdir(parents=True)
         f = writer.features
         self._enc = {k: VideoEncoder(self.tmp / f"{i}.mp4", f[k]["shape"][0], f[k]["shape"][1],
-                                     writer.fps, writer.crf, pix_fmt=f[k]["info"]["video.pix_fmt"])
+                                     writer.fps, writer.crf, writer.preset, pix_fmt=f[k]["info"]["video.pix_fmt"])
                      for i, k in enumerate(writer.video_keys)}
         self._cols: dict[str, list] = {k: [] for k in writer.lowdim_keys}
         self.image_stats: dict[str, list[np.ndarray]] = {k: [] for k in writer.video_keys}
@@ -153,11 +153,13 @@ class DatasetWriter:
         features: info.json features (e.g. ``kitchen_features(64)``); on resume must equal the
             stored ones (else DatasetError); may be None to resume with the stored ones.
         kitchen: also write meta/modality.json + meta/embodiment.json (Kitchen-Demos layout).
+        crf / preset: libx264's constant rate factor and speed preset (dem_jax.data.video.PRESETS) of the videos.
     """
 
     def __init__(self, root: str | os.PathLike, features: dict | None = None, fps: float = 20.0,
-                 robot_type: str = "PandaOmron", crf: int = DEFAULT_CRF, kitchen: bool = True):
-        self.root, self.crf = Path(root), crf
+                 robot_type: str = "PandaOmron", crf: int = DEFAULT_CRF, kitchen: bool = True,
+                 preset: str = "veryfast"):
+        self.root, self.crf, self.preset = Path(root), crf, preset
         meta = self.root / "meta"
         if (meta / "info.json").is_file():
             self.info = read_json(meta / "info.json")
