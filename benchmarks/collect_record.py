@@ -29,8 +29,8 @@ class FrameEnv:
 
     control_dt = 0.05
 
-    def __init__(self, worlds: int, resolution: int, horizon: int = 60):
-        self.n, self.horizon = worlds, horizon
+    def __init__(self, worlds: int, resolution: int, horizon: int = 60, on_device: bool = False):
+        self.n, self.horizon, self.on_device = worlds, horizon, on_device
         base = (np.add.outer(np.arange(resolution), np.arange(resolution)) % 256).astype(np.uint8)
         self.frames = np.stack([np.stack([np.roll(base, t, 0), np.roll(base, 2 * t, 1), base], -1)
                                 for t in range(64)])
@@ -39,6 +39,9 @@ class FrameEnv:
     def _state(self, t: int):
         done = np.full(self.n, t) >= self.goal
         img = np.broadcast_to(self.frames[t % 64], (self.n, 2) + self.frames.shape[1:])
+        if self.on_device:  # as a simulator's images are: on the default device (--device-planes)
+            import jax
+            img = jax.device_put(np.ascontiguousarray(img))
         return SimpleNamespace(obs={"images": img, "state": np.zeros((self.n, 16), np.float32)},
                                reward=done.astype(np.float32), done=done, metrics={"success": done},
                                info={"step": t})
@@ -68,6 +71,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--encode-threads", type=int_at_least(1), default=1,
                    help="threads recording a step's worlds in parallel, shared by the tasks (envs.collect "
                         "--encode-threads; 1: one world after another)")
+    p.add_argument("--device-planes", action="store_true",
+                   help="frames on the default device, converted to YUV planes there (envs.collect --device-planes)")
     p.add_argument("--preset", default="veryfast", choices=video.PRESETS,
                    help="libx264 speed preset (envs.collect --preset)")
     a = p.parse_args(argv)
@@ -84,9 +89,10 @@ def main(argv=None) -> None:
     pool = ThreadPoolExecutor(a.encode_threads) if a.encode_threads > 1 else None
 
     def one(j: int) -> None:
-        summaries.append(collect.collect_task("OpenDrawer", FrameEnv(a.worlds, a.resolution), act, f"{out}/{j}",
-                                              episodes=a.worlds, resolution=a.resolution, progress=False,
-                                              encode_pool=pool, preset=a.preset))
+        env = FrameEnv(a.worlds, a.resolution, on_device=a.device_planes)
+        summaries.append(collect.collect_task("OpenDrawer", env, act, f"{out}/{j}", episodes=a.worlds,
+                                              resolution=a.resolution, progress=False, encode_pool=pool,
+                                              preset=a.preset, device_planes=a.device_planes))
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=one, args=(j,)) for j in range(a.tasks)]
@@ -101,7 +107,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"{a.tasks - len(summaries)} task(s) failed (see above)")
     frames = a.tasks * frames_recorded(a.worlds, a.worlds)
     print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}, "
-          f"encode threads {a.encode_threads}, preset {a.preset}: "
+          f"encode threads {a.encode_threads}, preset {a.preset}{', device planes' if a.device_planes else ''}: "
           f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
           f"record_s {[s['record_s'] for s in summaries]}, sim_s {[s['sim_s'] for s in summaries]}")
 

@@ -13,11 +13,11 @@
 #             train.py run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels N  copy a wheel group only
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again;
-#             DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 128; DEMO_PRESET, libx264's, veryfast; each
-#             task's summary splits sim_s / record_s)
+#             DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 128; DEMO_PRESET, libx264's, veryfast;
+#             DEMO_PLANES=1: --device-planes; each task's summary splits sim_s / record_s)
 #   record    (after the wheels) benchmarks/collect_record.py: 8 tasks x 128 worlds of recording on the host's
 #             CPU alone: libx264 with its own thread count, one thread per encoder, + a pool of one thread per core,
-#             + preset ultrafast
+#             + preset ultrafast, + the YUV conversion on the GPU (--device-planes)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
 #             cameras: OpenDrawer alone (EVAL_ALONE=0: skipped), then all tasks with shared programs (run H: 9.1
 #             min; EVAL_PER_TASK=1: a program per task, EVAL_WORKERS compiles at once; EVAL_ONE_PROGRAM=1: the
@@ -132,12 +132,14 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     [ "${PIPESTATUS[0]}" = 0 ] || exit 1
     [ "$step" = install ] && exit 0
     run timeout 570 python -m envs.collect --tasks all --episodes "${DEMO_EPISODES:-100}" --resolution 256 \
-      --num-worlds "${DEMO_WORLDS:-128}" --workers 8 --preset "${DEMO_PRESET:-veryfast}" --out /root/data ;;
+      --num-worlds "${DEMO_WORLDS:-128}" --workers 8 --preset "${DEMO_PRESET:-veryfast}" ${DEMO_PLANES:+--device-planes} \
+      --out /root/data ;;
   record)  # the host's recording cost alone (no simulator; needs the wheels installed): run I's setting (libx264's
     # own threads, each task's worlds one after another), one libx264 thread, a shared pool of one per core, then
-    # libx264's ultrafast preset
+    # libx264's ultrafast preset, and that with the frames converted to YUV on the GPU
     r="run timeout 150 python benchmarks/collect_record.py --worlds 128 --tasks 8"
-    $r --encoder-threads 0; $r; $r --encode-threads "$(nproc)"; $r --preset ultrafast ;;
+    $r --encoder-threads 0; $r; $r --encode-threads "$(nproc)"; $r --preset ultrafast
+    $r --preset ultrafast --device-planes ;;
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"

@@ -28,6 +28,7 @@ refuses to add episodes to a dataset recorded on another kitchen (their images w
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -42,7 +43,7 @@ from dem_jax.argtypes import float_at_least, int_at_least, parsed_tasks
 from dem_jax.data.errors import DatasetError
 from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
 from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
-from dem_jax.data.video import PRESETS
+from dem_jax.data.video import PRESETS, Planes, rgb_to_planes
 from dem_jax.data.writer import DatasetWriter, kitchen_features
 from envs.paraphrases import load_paraphrases
 
@@ -58,9 +59,19 @@ def auto_pix_fmt(resolution: int) -> str:
     return "yuv444p" if resolution < 128 else "yuv420p"
 
 
+@functools.lru_cache(maxsize=None)
+def _planes_fn(pix_fmt: str):
+    """Jitted: uint8 RGB images [N, 2, H, W, 3] -> (the encoders' planes [N, 2, ...], RGB thumbnails [::4, ::4]),
+    computed where the images are (the GPU), so the host gets 1.5 bytes per pixel for yuv420p instead of 3 and
+    runs no libswscale conversion per frame (dem_jax.data.video.rgb_to_planes)."""
+    import jax
+    return jax.jit(lambda images: (rgb_to_planes(images, pix_fmt), images[:, :, ::4, ::4]))
+
+
 def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: int, seed: int,
                   max_keep: int, on_commit=None, on_step=None,
-                  patience: float = 2.0, timing: dict | None = None, encode_pool=None) -> tuple[int, int]:
+                  patience: float = 2.0, timing: dict | None = None, encode_pool=None,
+                  device_planes: bool = False) -> tuple[int, int]:
     """Roll out one batch of ``env.num_worlds``-style worlds; commit up to ``max_keep`` successes.
 
     Args:
@@ -75,11 +86,16 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
         encode_pool: an executor (``concurrent.futures``) that records the worlds' frames of a step in parallel
             (each world has its own encoders, so its frames stay in order; PyAV releases the GIL while encoding);
             None: one world after another. Commits stay in world order on the calling thread either way.
+        device_planes: convert the frames to the encoders' YUV planes where the env's images are (jax,
+            dem_jax.data.video.rgb_to_planes; within 1 of libswscale's values) and hand the recorders those: the
+            host gets 1.5 bytes per pixel instead of 3 and runs no conversion per frame. Off by default: on a CPU
+            it is slower (XLA's conversion competes with the encoders), and it is not yet timed on a GPU host.
     Returns (worlds rolled out, episodes committed).
     """
     import jax
 
     cams = [video_key(c) for c in DEFAULT_CAMERAS]
+    to_planes = _planes_fn(writer.features[cams[0]]["info"]["video.pix_fmt"]) if device_planes else None
     paraphrases = load_paraphrases()[task]
     reset_key, act_key = jax.random.split(rng_key)
     state = env.reset(reset_key)
@@ -92,7 +108,10 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
         for t in range(int(env.horizon)):
             t_sim = time.perf_counter()
             action = act(state, jax.random.fold_in(act_key, t))
-            images = np.asarray(state.obs["images"])
+            if to_planes is None:
+                images = np.asarray(state.obs["images"])
+            else:
+                planes, thumbs = (np.asarray(x) for x in to_planes(state.obs["images"]))
             vec = np.asarray(state.obs["state"], np.float32)
             action_np = np.asarray(action, np.float32)
             state = env.step(state, action)
@@ -103,8 +122,11 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
             running = np.flatnonzero(active)
 
             def add(i):
-                recs[i].add({cams[0]: images[i, 0], cams[1]: images[i, 1], STATE_KEY: vec[i],
-                             ACTION_KEY: action_np[i], "next.reward": reward[i],
+                if to_planes is None:
+                    frames = {cams[0]: images[i, 0], cams[1]: images[i, 1]}
+                else:
+                    frames = {c: Planes(planes[i, j], thumbs[i, j]) for j, c in enumerate(cams)}
+                recs[i].add({**frames, STATE_KEY: vec[i], ACTION_KEY: action_np[i], "next.reward": reward[i],
                              "next.done": bool(done[i] or success[i])})
             if encode_pool is None:
                 for i in running:
@@ -175,12 +197,13 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                  seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
                  max_batches: int | None = None, progress: bool = True,
                  patience: float = 2.0, stop: threading.Event | None = None,
-                 position: int | None = None, encode_pool=None) -> dict:
+                 position: int | None = None, encode_pool=None, device_planes: bool = False) -> dict:
     """Collect ``task`` into ``<out>/<task>`` until it holds ``episodes`` episodes (resumable).
 
     ``stop`` (set by another thread) ends the task after the batch in flight; ``position`` is the
     progress bar's line when several tasks run at once; ``encode_pool`` records a step's worlds in parallel
-    (:func:`rollout_batch`; the same files as without).
+    (:func:`rollout_batch`; the same files as without); ``device_planes`` converts the frames to YUV where the env's
+    images are (:func:`rollout_batch`).
 
     Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min", "sim_s",
     "record_s"}: ``sim_s`` the seconds in the expert / env calls (compiles included) and their results' transfer,
@@ -214,7 +237,8 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                                     next_batch, seed, episodes - writer.num_episodes,
                                     on_commit=bar.update if bar else None,
                                     on_step=_step_hook(bar, next_batch, env.horizon),
-                                    patience=patience, timing=timing, encode_pool=encode_pool)
+                                    patience=patience, timing=timing, encode_pool=encode_pool,
+                                    device_planes=device_planes)
             worlds += n
             next_batch += 1
             batches += 1
@@ -250,6 +274,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--preset", default="veryfast", choices=PRESETS,
                    help="libx264 speed preset: ultrafast records a 256^2 render in 35-50%% less host time and "
                         "decodes faster, in ~1.9x the bytes (docs/data.md)")
+    p.add_argument("--device-planes", action="store_true",
+                   help="convert frames to the encoders' YUV planes on the device (half the bytes to the host, no "
+                        "libswscale per frame); slower on a CPU, not yet timed on a GPU host")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
                    help="auto: yuv444p below 128 px (chroma subsampling costs small renders "
                         "~5 dB PSNR), else yuv420p (the Kitchen-Demos format; 2x faster decode)")
@@ -303,7 +330,8 @@ def main(argv=None) -> int:
                                seed=args.seed, task_id=list(envs.TASKS).index(task), crf=args.crf,
                                pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
                                patience=args.patience, stop=stop,
-                               position=i if args.workers > 1 else None, encode_pool=encode_pool)
+                               position=i if args.workers > 1 else None, encode_pool=encode_pool,
+                               device_planes=args.device_planes)
         print(json.dumps(summary), flush=True)
         return summary
 

@@ -336,3 +336,22 @@ def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatc
     assert "invalid choice: 'warp9'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="preset must be one of libx264's"):
         VideoEncoder(tmp_path / "x.mp4", 16, 16, preset="warp9")
+
+
+def test_device_planes_record_the_same_episodes(tmp_path, monkeypatch, capsys):
+    """``--device-planes`` (frames converted to YUV planes by jax before they reach the host) keeps the episodes,
+    tables and image statistics of the RGB path, and its videos decode close to it (a swapped plane: tens off)."""
+    from dem_jax.data.video import decode_video
+    _fake_registry(monkeypatch)
+    for form, extra in (("rgb", []), ("planes", ["--device-planes"])):
+        assert collect.main(["--tasks", "OpenDrawer", "--episodes", "3", "--out", str(tmp_path / form),
+                             "--resolution", "16", "--num-worlds", "4", *extra]) == 0
+    rgb, planes = tmp_path / "rgb" / "OpenDrawer", tmp_path / "planes" / "OpenDrawer"
+    assert _dataset_rows(rgb) == _dataset_rows(planes)
+    for name in ("episodes_stats.jsonl", "episodes.jsonl"):
+        assert (rgb / "meta" / name).read_text() == (planes / "meta" / name).read_text()
+    videos = sorted(p.relative_to(rgb) for p in rgb.rglob("*.mp4"))
+    assert len(videos) == 6 and videos == sorted(p.relative_to(planes) for p in planes.rglob("*.mp4"))
+    for v in videos:
+        a, b = decode_video(rgb / v).astype(int), decode_video(planes / v).astype(int)
+        assert a.shape == b.shape and np.abs(a - b).mean() < 2.0  # crf 10 on 16 px frames: ~1.2

@@ -153,3 +153,45 @@ def test_encoders_start_no_threads_of_their_own(tmp_path):
     assert added[1] <= 0, added
     assert added[0] >= 4 or (os.cpu_count() or 1) == 1, added   # the check itself can tell
     assert inspect.signature(VideoEncoder).parameters["threads"].default == 1
+
+
+@pytest.mark.parametrize("pix_fmt", ["yuv420p", "yuv444p"])
+def test_planes_converted_on_the_device_match_libswscale(tmp_path, pix_fmt):
+    """`rgb_to_planes` (jax, run where the images are) gives libswscale's planes of `VideoEncoder.write` to within 1,
+    a recorder fed `Planes` writes videos that decode like the RGB path's, with the same image statistics, and
+    planes of the wrong shape are refused."""
+    import av
+    import jax
+
+    from dem_jax.data import video
+    from dem_jax.data.synthetic import synthetic_frames
+    frames = synthetic_frames(np.random.default_rng(3), 12, 32)
+    frames[:, 8:16, 8:24] = np.random.default_rng(4).integers(0, 256, (12, 8, 16, 3), dtype=np.uint8)  # noise
+    mine = np.asarray(jax.jit(lambda f: video.rgb_to_planes(f, pix_fmt))(frames))
+    assert mine.shape == (12, *video.planes_shape(32, 32, pix_fmt)) and mine.dtype == np.uint8
+    ref = np.stack([av.VideoFrame.from_ndarray(f, format="rgb24").reformat(
+        format=pix_fmt, interpolation=video._TO_YUV).to_ndarray() for f in frames])
+    diff = np.abs(mine.astype(int) - ref)
+    assert diff.max() <= 1 and (diff == 0).mean() >= 0.95, (diff.max(), (diff == 0).mean())
+
+    feats = kitchen_features(32, pix_fmt=pix_fmt)
+    for form in ("rgb", "planes"):
+        w = DatasetWriter(tmp_path / form, feats)
+        rec = w.recorder()
+        for t in range(len(frames)):
+            img = (frames[t] if form == "rgb" else
+                   video.Planes(mine[t], frames[t][::4, ::4]))
+            rec.add({CAMS[0]: img, CAMS[1]: img, "observation.state": np.zeros(16), "action": np.zeros(12)})
+        w.commit(rec, "open the drawer")
+        w.finalize()
+    rgb, planes = LeRobotDataset(tmp_path / "rgb"), LeRobotDataset(tmp_path / "planes")
+    a, b = (decode_video(d.video_path(0, CAMS[0])) for d in (rgb, planes))
+    assert psnr(b, frames) >= psnr(a, frames) - 0.5 and np.abs(a.astype(int) - b).mean() < 1.0
+    ep_stats = [json.loads((tmp_path / form / "meta/episodes_stats.jsonl").read_text())["stats"]
+                for form in ("rgb", "planes")]
+    assert ep_stats[0][CAMS[0]] == ep_stats[1][CAMS[0]] and CAMS[0] in ep_stats[0]  # from the same thumbnails
+    enc = video.VideoEncoder(tmp_path / "x.mp4", 32, 32, pix_fmt=pix_fmt)
+    with pytest.raises(ValueError, match="planes must be uint8"):
+        enc.write_planes(np.zeros((32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match="pix_fmt must be one of"):
+        video.rgb_to_planes(frames, "nv12")

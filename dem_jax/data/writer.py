@@ -33,7 +33,7 @@ from dem_jax.data.kitchen_demos import (ACTION_NAMES, DEFAULT_CAMERAS, EMBODIMEN
                                         default_modality, video_key)
 from dem_jax.data.lerobot import (ACTION_KEY, CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, STATE_KEY,
                                   VIDEO_PATH, atomic_write_text, episode_path, read_json)
-from dem_jax.data.video import DEFAULT_CRF, VideoEncoder, video_info
+from dem_jax.data.video import DEFAULT_CRF, Planes, VideoEncoder, video_info
 
 _PA = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
 _AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index",
@@ -109,15 +109,20 @@ class EpisodeRecorder:
         return self.length
 
     def add(self, step: dict[str, np.ndarray]) -> None:
-        """Record one control step: every video key (uint8 [H,W,3]), state, action (+ optional
+        """Record one control step: every video key (uint8 [H,W,3], or video.Planes), state, action (+ optional
         next.reward / next.done, default 0 / False). Raises ValueError on a missing key or shape."""
         for k, enc in self._enc.items():
             if k not in step:
                 raise ValueError(f"EpisodeRecorder.add: missing video '{k}'")
-            frame = np.asarray(step[k])
-            enc.write(frame)
+            if isinstance(step[k], Planes):  # converted on the device (envs.collect)
+                enc.write_planes(np.asarray(step[k].planes))
+                thumb = step[k].thumb
+            else:
+                frame = np.asarray(step[k])
+                enc.write(frame)
+                thumb = frame[::4, ::4]
             if self.length % 10 == 0:
-                self.image_stats[k].append(frame[::4, ::4])
+                self.image_stats[k].append(np.asarray(thumb))
         for k in self._cols:
             feat = self._w.features[k]
             if k in step:
