@@ -109,11 +109,16 @@ PY
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
     copy_repo && EVAL_TIMEOUT=${EVAL_TIMEOUT:-1500} bg eval eval; poll eval $((${DEADLINE:-570} - SECONDS)) ;;
   e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> one-program evaluation
+    # Sized for one session's 30 min (run J: 14 tasks x 50 demos of 64 worlds took 10.7 min on a fresh machine, so
+    # 18 x 50 + 11.5 min of training + a cold evaluation compile would not fit): E2E_DEMOS demos per task from
+    # E2E_WORLDS worlds (30 / 40), E2E_EPISODES evaluation episodes per task (50).
     # A failure before the first checkpoint (runs I and J: the collection) gets one retry; the datasets resume.
     t="python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False"
+    t="$t --config.data.collect.episodes_per_task=${E2E_DEMOS:-30} --config.data.collect.num_worlds=${E2E_WORLDS:-40}"
     run $t || compgen -G "/root/mid/checkpoints/[0-9]*" > /dev/null || run $t
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
-    run timeout 900 python evaluate.py --checkpoint /root/mid --tasks all --episodes 100 --num-envs 100 --resolution 128 --videos 1 --one-program --out /root/mid/eval
+    n=${E2E_EPISODES:-50}
+    run timeout 900 python evaluate.py --checkpoint /root/mid --tasks all --episodes $n --num-envs $n --resolution 128 --videos 1 --one-program --out /root/mid/eval
     cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;
   bg-e2e)
     bash benchmarks/gpu_run.sh install
