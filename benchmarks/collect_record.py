@@ -21,6 +21,7 @@ import numpy as np
 
 from dem_jax.argtypes import int_at_least
 from dem_jax.data import video, writer
+from dem_jax.data.encoder_procs import EncoderProcesses
 from envs import collect
 
 
@@ -71,11 +72,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--encode-threads", type=int_at_least(1), default=1,
                    help="threads recording a step's worlds in parallel, shared by the tasks (envs.collect "
                         "--encode-threads; 1: one world after another)")
+    p.add_argument("--encode-procs", type=int_at_least(0), default=0,
+                   help="processes running the encoders (envs.collect --encode-procs; 0: in the recording threads)")
     p.add_argument("--device-planes", action="store_true",
                    help="frames on the default device, converted to YUV planes there (envs.collect --device-planes)")
     p.add_argument("--preset", default="veryfast", choices=video.PRESETS,
                    help="libx264 speed preset (envs.collect --preset)")
     a = p.parse_args(argv)
+    if a.encode_procs and a.encoder_threads != 1:
+        p.error("--encoder-threads applies to encoders in the recording threads, not with --encode-procs")
     if a.resolution % 2:
         p.error(f"--resolution must be even (H.264 4:2:0), got {a.resolution}")
     return a
@@ -87,12 +92,13 @@ def main(argv=None) -> None:
     act = lambda state, key: np.zeros((a.worlds, 12), np.float32)  # noqa: E731
     out, summaries = tempfile.mkdtemp(prefix="collect_record_"), []
     pool = ThreadPoolExecutor(a.encode_threads) if a.encode_threads > 1 else None
+    procs = EncoderProcesses(a.encode_procs, a.resolution * a.resolution * 3) if a.encode_procs else None
 
     def one(j: int) -> None:
         env = FrameEnv(a.worlds, a.resolution, on_device=a.device_planes)
         summaries.append(collect.collect_task("OpenDrawer", env, act, f"{out}/{j}", episodes=a.worlds,
                                               resolution=a.resolution, progress=False, encode_pool=pool,
-                                              preset=a.preset, device_planes=a.device_planes))
+                                              preset=a.preset, device_planes=a.device_planes, encoders=procs))
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=one, args=(j,)) for j in range(a.tasks)]
@@ -103,11 +109,13 @@ def main(argv=None) -> None:
     wall = time.perf_counter() - t0
     if pool is not None:
         pool.shutdown()
+    if procs is not None:
+        procs.close()
     if len(summaries) != a.tasks:
         raise SystemExit(f"{a.tasks - len(summaries)} task(s) failed (see above)")
     frames = a.tasks * frames_recorded(a.worlds, a.worlds)
     print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}, "
-          f"encode threads {a.encode_threads}, preset {a.preset}{', device planes' if a.device_planes else ''}: "
+          f"encode threads {a.encode_threads}, encode procs {a.encode_procs}, preset {a.preset}{', device planes' if a.device_planes else ''}: "
           f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
           f"record_s {[s['record_s'] for s in summaries]}, sim_s {[s['sim_s'] for s in summaries]}")
 

@@ -14,10 +14,11 @@
 #   wheels N  copy a wheel group only
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again;
 #             DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 128; DEMO_PRESET, libx264's, veryfast;
-#             DEMO_PLANES=1: --device-planes; each task's summary splits sim_s / record_s)
+#             DEMO_PLANES=1: --device-planes; DEMO_PROCS=N: --encode-procs N; each task's summary splits sim_s /
+#             record_s)
 #   record    (after the wheels) benchmarks/collect_record.py: 8 tasks x 128 worlds of recording on the host's
-#             CPU alone: libx264 with its own thread count, one thread per encoder, + a pool of one thread per core,
-#             + preset ultrafast, + the YUV conversion on the GPU (--device-planes)
+#             CPU alone: a pool of one thread per core (run J's best), the encoders in one process per core
+#             (--encode-procs), both with preset ultrafast, + the YUV conversion on the GPU (--device-planes)
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
 #             cameras: OpenDrawer alone (EVAL_ALONE=0: skipped), then all tasks with shared programs (run H: 9.1
 #             min; EVAL_PER_TASK=1: a program per task, EVAL_WORKERS compiles at once; EVAL_ONE_PROGRAM=1: the
@@ -138,13 +139,13 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     [ "$step" = install ] && exit 0
     run timeout 570 python -m envs.collect --tasks all --episodes "${DEMO_EPISODES:-100}" --resolution 256 \
       --num-worlds "${DEMO_WORLDS:-128}" --workers 8 --preset "${DEMO_PRESET:-veryfast}" ${DEMO_PLANES:+--device-planes} \
-      --out /root/data ;;
-  record)  # the host's recording cost alone (no simulator; needs the wheels installed): run I's setting (libx264's
-    # own threads, each task's worlds one after another), one libx264 thread, a shared pool of one per core, then
-    # libx264's ultrafast preset, and that with the frames converted to YUV on the GPU
-    r="run timeout 150 python benchmarks/collect_record.py --worlds 128 --tasks 8"
-    $r --encoder-threads 0; $r; $r --encode-threads "$(nproc)"; $r --preset ultrafast
-    $r --preset ultrafast --device-planes ;;
+      ${DEMO_PROCS:+--encode-procs $DEMO_PROCS} --out /root/data ;;
+  record)  # the host's recording cost alone (no simulator; needs the wheels installed): run J's best (a shared pool
+    # of one thread per core, 67.5-68.0 s), the encoders in one process per core, both again with libx264's
+    # ultrafast preset, and the processes with the frames converted to YUV on the GPU (runs I and J: docs/data.md)
+    r="run timeout 150 python benchmarks/collect_record.py --worlds 128 --tasks 8" c=$(nproc)
+    $r --encode-threads $c; $r --encode-procs $c; $r --encode-procs $c --preset ultrafast
+    $r --encode-threads $c --preset ultrafast; $r --encode-procs $c --preset ultrafast --device-planes ;;
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"

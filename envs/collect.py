@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from dem_jax.argtypes import float_at_least, int_at_least, parsed_tasks
+from dem_jax.data.encoder_procs import EncoderProcesses
 from dem_jax.data.errors import DatasetError
 from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
 from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
@@ -199,13 +200,15 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                  seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
                  max_batches: int | None = None, progress: bool = True,
                  patience: float = 2.0, stop: threading.Event | None = None,
-                 position: int | None = None, encode_pool=None, device_planes: bool = False) -> dict:
+                 position: int | None = None, encode_pool=None, device_planes: bool = False,
+                 encoders=None) -> dict:
     """Collect ``task`` into ``<out>/<task>`` until it holds ``episodes`` episodes (resumable).
 
     ``stop`` (set by another thread) ends the task after the batch in flight; ``position`` is the
     progress bar's line when several tasks run at once; ``encode_pool`` records a step's worlds in parallel
     (:func:`rollout_batch`; the same files as without); ``device_planes`` converts the frames to YUV where the env's
-    images are (:func:`rollout_batch`).
+    images are (:func:`rollout_batch`); ``encoders`` (a :class:`dem_jax.data.encoder_procs.EncoderProcesses`) runs
+    the videos' encoders in its processes (the same files).
 
     Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min", "sim_s",
     "record_s"}: ``sim_s`` the seconds in the expert / env calls (compiles included) and their results' transfer,
@@ -218,7 +221,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
         pix_fmt = auto_pix_fmt(resolution)
     fps = 1.0 / float(getattr(env, "control_dt", 0.05))
     writer = DatasetWriter(root, kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt), fps=fps,
-                           crf=crf, preset=preset)
+                           crf=crf, preset=preset, encoders=encoders)
     state_path = root / "meta" / "collect.json"
     saved = read_json(state_path) if state_path.is_file() else {}
     next_batch = max([int(saved.get("next_batch", 0))] +
@@ -290,7 +293,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="tasks collected at once in threads (their compiles overlap; same episodes)")
     p.add_argument("--encode-threads", type=int_at_least(0), default=0,
                    help="threads recording the worlds' frames of a step in parallel, shared by all tasks "
-                        "(0: one per CPU core; 1: one world after another; the same files either way)")
+                        "(0: one per CPU core, or 1 with --encode-procs; 1: one world after another; the same "
+                        "files either way)")
+    p.add_argument("--encode-procs", type=int_at_least(0), default=0,
+                   help="processes running the video encoders, shared by all tasks (0: none, the encoders run in "
+                        "the recording threads; the same files either way; docs/data.md)")
     args = p.parse_args(argv)
     import envs
     args.tasks = parsed_tasks(p, args.tasks, envs.TASKS)
@@ -316,8 +323,12 @@ def main(argv=None) -> int:
     build_lock = threading.Lock()
     # One pool records every task's worlds: a task thread alone encoded its 2 x num_worlds frames per step
     # one after another (PyAV releases the GIL while encoding, so they can run on all cores).
-    n_encode = args.encode_threads or os.cpu_count() or 1
+    # --encode-procs: the encoders run in processes (in threads PyAV holds the GIL for part of each frame); a
+    # recording thread then only copies the frames, so one is enough.
+    n_encode = args.encode_threads or (1 if args.encode_procs else os.cpu_count() or 1)
     encode_pool = ThreadPoolExecutor(max_workers=n_encode, thread_name_prefix="encode") if n_encode > 1 else None
+    encoders = (EncoderProcesses(args.encode_procs, args.resolution * args.resolution * 3)
+                if args.encode_procs else None)
 
     def one(i_task):
         i, task = i_task
@@ -333,7 +344,7 @@ def main(argv=None) -> int:
                                pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
                                patience=args.patience, stop=stop,
                                position=i if args.workers > 1 else None, encode_pool=encode_pool,
-                               device_planes=args.device_planes)
+                               device_planes=args.device_planes, encoders=encoders)
         print(json.dumps(summary), flush=True)
         return summary
 
@@ -351,10 +362,12 @@ def main(argv=None) -> int:
     finally:
         if encode_pool is not None:
             encode_pool.shutdown(wait=True)
+        if encoders is not None:
+            encoders.close()
     total = sum(s["new_episodes"] for s in summaries)
     wall = time.time() - t0
     print(json.dumps({"new_episodes": total, "seconds": round(wall, 1), "workers": args.workers,
-                      "encode_threads": n_encode,
+                      "encode_threads": n_encode, "encode_procs": args.encode_procs,
                       "episodes_per_min": round(60 * total / max(wall, 1e-9), 2),
                       **{k: round(sum(s[k] for s in summaries), 1) for k in ("sim_s", "record_s")}}))
     return 0

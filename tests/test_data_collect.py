@@ -181,14 +181,19 @@ def _dataset_rows(root):
 
 
 def test_workers_collect_the_same_episodes_as_one_at_a_time(tmp_path, monkeypatch, capsys):
+    """3 tasks at once, their encoders in 2 processes: the same episodes and videos as one task at a time."""
     _fake_registry(monkeypatch)
     args = ["--tasks", "all", "--episodes", "5", "--resolution", "16", "--num-worlds", "4"]
     assert collect.main(args + ["--out", str(tmp_path / "one")]) == 0
     capsys.readouterr()
-    assert collect.main(args + ["--out", str(tmp_path / "three"), "--workers", "3"]) == 0
+    assert collect.main(args + ["--out", str(tmp_path / "three"), "--workers", "3", "--encode-procs", "2"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert sorted(x["task"] for x in lines[:3]) == ["CloseFridge", "OpenCabinet", "OpenDrawer"]
     assert lines[-1]["new_episodes"] == 15 and lines[-1]["workers"] == 3
+    assert lines[-1]["encode_procs"] == 2 and lines[-1]["encode_threads"] == 1
+    videos = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*.mp4"))
+    assert len(videos) == 30 and all((tmp_path / "one" / v).read_bytes() == (tmp_path / "three" / v).read_bytes()
+                                     for v in videos)
     assert lines[-1]["record_s"] == pytest.approx(sum(x["record_s"] for x in lines[:3]), abs=0.2)
     for task in ("OpenDrawer", "CloseFridge", "OpenCabinet"):
         assert _dataset_rows(tmp_path / "one" / task) == _dataset_rows(tmp_path / "three" / task)
@@ -299,10 +304,13 @@ def test_workers_on_a_gpu_build_uncaptured_envs_one_at_a_time(tmp_path, monkeypa
     assert all(end <= start for (_, end), (start, _) in zip(spans, spans[1:]))  # no two builds overlap
 
 
-def test_an_encode_pool_writes_the_same_files(tmp_path):
-    """Recording a step's worlds in parallel (``encode_pool``) gives the same episodes, videos and tables as one
-    world after another: each world has its own encoders, and commits stay in world order."""
+def test_an_encode_pool_and_encoder_processes_write_the_same_files(tmp_path):
+    """Recording a step's worlds in parallel (``encode_pool``), or with the encoders in processes (``encoders``),
+    gives the same episodes, videos and tables as one world after another: each world has its own encoders, and
+    commits stay in world order."""
     from concurrent.futures import ThreadPoolExecutor
+
+    from dem_jax.data.encoder_procs import EncoderProcesses
 
     def files(root):
         return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
@@ -314,9 +322,15 @@ def test_an_encode_pool_writes_the_same_files(tmp_path):
         s = collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "pool", episodes=8,
                                  resolution=16, progress=False, encode_pool=pool)
     assert s["episodes"] == 8
-    serial, pooled = files(tmp_path / "serial" / "OpenDrawer"), files(tmp_path / "pool" / "OpenDrawer")
-    assert sum(k.endswith(".mp4") for k in serial) == 16 and serial.keys() == pooled.keys()
-    assert [k for k in serial if serial[k] != pooled[k]] == []
+    with EncoderProcesses(2, 16 * 16 * 3, slots=4) as procs:
+        s = collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "procs", episodes=8,
+                                 resolution=16, progress=False, encoders=procs)
+    assert s["episodes"] == 8
+    serial = files(tmp_path / "serial" / "OpenDrawer")
+    assert sum(k.endswith(".mp4") for k in serial) == 16
+    for form in ("pool", "procs"):
+        other = files(tmp_path / form / "OpenDrawer")
+        assert serial.keys() == other.keys() and [k for k in serial if serial[k] != other[k]] == [], form
 
 
 def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatch, capsys):

@@ -98,7 +98,8 @@ class EpisodeRecorder:
         self.tmp = writer.root / ".tmp" / uuid.uuid4().hex
         self.tmp.mkdir(parents=True)
         f = writer.features
-        self._enc = {k: VideoEncoder(self.tmp / f"{i}.mp4", f[k]["shape"][0], f[k]["shape"][1],
+        make = writer.encoders.encoder if writer.encoders is not None else VideoEncoder
+        self._enc = {k: make(self.tmp / f"{i}.mp4", f[k]["shape"][0], f[k]["shape"][1],
                                      writer.fps, writer.crf, writer.preset, pix_fmt=f[k]["info"]["video.pix_fmt"])
                      for i, k in enumerate(writer.video_keys)}
         self._cols: dict[str, list] = {k: [] for k in writer.lowdim_keys}
@@ -159,12 +160,14 @@ class DatasetWriter:
             stored ones (else DatasetError); may be None to resume with the stored ones.
         kitchen: also write meta/modality.json + meta/embodiment.json (Kitchen-Demos layout).
         crf / preset: libx264's constant rate factor and speed preset (dem_jax.data.video.PRESETS) of the videos.
+        encoders: a :class:`dem_jax.data.encoder_procs.EncoderProcesses` whose processes run the recorders' video
+            encoders (the same files; the recording thread only copies each frame); None: encoded in that thread.
     """
 
     def __init__(self, root: str | os.PathLike, features: dict | None = None, fps: float = 20.0,
                  robot_type: str = "PandaOmron", crf: int = DEFAULT_CRF, kitchen: bool = True,
-                 preset: str = "veryfast"):
-        self.root, self.crf, self.preset = Path(root), crf, preset
+                 preset: str = "veryfast", encoders=None):
+        self.root, self.crf, self.preset, self.encoders = Path(root), crf, preset, encoders
         meta = self.root / "meta"
         if (meta / "info.json").is_file():
             self.info = read_json(meta / "info.json")
