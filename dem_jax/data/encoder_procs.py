@@ -15,6 +15,7 @@ Why: in threads, 8 or 16 of a collection's encoders on 16 cores recorded a frame
 """
 from __future__ import annotations
 
+import mmap
 import os
 import queue
 import signal
@@ -45,9 +46,10 @@ class _Worker:
         fd, ring_path = tempfile.mkstemp(prefix=f"dem_jax_enc{index}_", dir=shm_dir)
         try:
             os.ftruncate(fd, slots * frame_bytes)
+            self.ring = _map(fd, slots, frame_bytes)
         finally:
             os.close(fd)
-        self.ring = np.memmap(ring_path, np.uint8, mode="r+", shape=(slots, frame_bytes))
+        self.ring[:] = 0   # touch every page now: a first touch in write() costs ~0.3 ms per 256^2 frame
         cmd_r, cmd_w = os.pipe()
         rep_r, rep_w = os.pipe()
         try:
@@ -306,10 +308,19 @@ def _serve(cmd: Connection, rep: Connection, ring: np.ndarray) -> None:
         enc.close()
 
 
+def _map(fd: int, slots: int, frame_bytes: int) -> np.ndarray:
+    """The shared ring of an open file as a plain uint8 [slots, frame_bytes] array (no np.memmap overhead)."""
+    return np.frombuffer(mmap.mmap(fd, slots * frame_bytes), np.uint8).reshape(slots, frame_bytes)
+
+
 def main(argv: list[str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # a Ctrl-C is the parent's to handle; it closes the pipe
     cmd_fd, rep_fd, ring_path, slots, frame_bytes = argv
-    ring = np.memmap(ring_path, np.uint8, mode="r+", shape=(int(slots), int(frame_bytes)))
+    fd = os.open(ring_path, os.O_RDWR)
+    try:
+        ring = _map(fd, int(slots), int(frame_bytes))
+    finally:
+        os.close(fd)
     _serve(Connection(int(cmd_fd), writable=False), Connection(int(rep_fd), readable=False), ring)
 
 
