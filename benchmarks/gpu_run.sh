@@ -14,8 +14,8 @@
 #   wheels N  copy a wheel group only
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again;
 #             DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 128; DEMO_PRESET, libx264's, veryfast;
-#             DEMO_PLANES=1: --device-planes; DEMO_PROCS=N: --encode-procs N; each task's summary splits sim_s /
-#             record_s)
+#             DEMO_PLANES=1: --device-planes; DEMO_PROCS=N: --encode-procs N; DEMO_MIXED=1: --mixed, one env of
+#             DEMO_WORLDS worlds for all tasks, instead of 8 collector threads; the summaries split sim_s / record_s)
 #   record    (after the wheels) benchmarks/collect_record.py: 8 tasks x 128 worlds of recording on the host's
 #             CPU alone: a pool of one thread per core (run J's best), the encoders in one process per core
 #             (--encode-procs), both with preset ultrafast, + the YUV conversion on the GPU (--device-planes)
@@ -32,7 +32,8 @@
 #   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background (QUICK= bg-infer: all of
 #                infer; with a short budget: 'QUICK= bash benchmarks/gpu_run.sh bg-infer; bash benchmarks/gpu_run.sh poll infer')
 #   bg-eval 2    install the wheels, wait for the infer job, start eval in the background, wait for it
-#   bg-e2e 2     install the wheels, start the end-to-end run (dem.py:mid: demos -> 10 min training -> eval)
+#   bg-e2e 2     install the wheels, start the end-to-end run (dem.py:mid: demos of one mixed env -> 10 min training
+#                -> eval; E2E_MIXED=0: the demos from 8 collector threads)
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 # Budget: each refused start costs 90-180 s of the session's 30 min and a start ~1-6 min of held time; the
 # wheels + eval plan needs ~12 min after the start, so with less left run only the wheel-less step (infer).
@@ -113,10 +114,13 @@ PY
     # Sized for one session's 30 min (run J: 14 tasks x 50 demos of 64 worlds took 10.7 min on a fresh machine, so
     # 18 x 50 + 11.5 min of training + a cold evaluation compile would not fit): E2E_DEMOS demos per task from
     # E2E_WORLDS worlds (30 / 40), E2E_EPISODES evaluation episodes per task (50).
-    # A failure before the first checkpoint (runs I and J: the collection) gets one retry; the datasets resume.
+    # The demos come from one mixed env of all tasks (one compile instead of 18: envs.collect --mixed; E2E_MIXED=0:
+    # 8 collector threads). A failure before the first checkpoint (runs I and J: the collection) gets one retry
+    # with the 8 threads; the datasets resume.
     t="python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False"
     t="$t --config.data.collect.episodes_per_task=${E2E_DEMOS:-30} --config.data.collect.num_worlds=${E2E_WORLDS:-40}"
-    run $t || compgen -G "/root/mid/checkpoints/[0-9]*" > /dev/null || run $t
+    m=$([ "${E2E_MIXED:-1}" = 1 ] && echo True || echo False)
+    run $t --config.data.collect.mixed=$m || compgen -G "/root/mid/checkpoints/[0-9]*" > /dev/null || run $t
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
     n=${E2E_EPISODES:-50}
     run timeout 900 python evaluate.py --checkpoint /root/mid --tasks all --episodes $n --num-envs $n --resolution 128 --videos 1 --one-program --out /root/mid/eval
@@ -138,7 +142,7 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     [ "${PIPESTATUS[0]}" = 0 ] || exit 1
     [ "$step" = install ] && exit 0
     run timeout 570 python -m envs.collect --tasks all --episodes "${DEMO_EPISODES:-100}" --resolution 256 \
-      --num-worlds "${DEMO_WORLDS:-128}" --workers 8 --preset "${DEMO_PRESET:-veryfast}" ${DEMO_PLANES:+--device-planes} \
+      --num-worlds "${DEMO_WORLDS:-128}" $([ -n "$DEMO_MIXED" ] && echo --mixed || echo --workers 8) --preset "${DEMO_PRESET:-veryfast}" ${DEMO_PLANES:+--device-planes} \
       ${DEMO_PROCS:+--encode-procs $DEMO_PROCS} --out /root/data ;;
   record)  # the host's recording cost alone (no simulator; needs the wheels installed): run J's best (a shared pool
     # of one thread per core, 67.5-68.0 s), the encoders in one process per core, both again with libx264's

@@ -44,9 +44,11 @@ def get_config(arg=None):
     c.data.collect = ml_collections.ConfigDict()
     c.data.collect.episodes_per_task = 50  # demonstrations per task when generating
     c.data.collect.resolution = 256  # render resolution of generated demos [px]
-    c.data.collect.num_worlds = 8    # parallel MJX worlds while collecting
+    c.data.collect.num_worlds = 8    # parallel MJX worlds per task while collecting
     c.data.collect.seed = 0          # collection seed (scene layouts)
     c.data.collect.workers = 1       # tasks collected at once (threads; their compiles overlap)
+    c.data.collect.mixed = False     # all tasks in ONE env and its programs (one compile; num_worlds x tasks
+    #                                  worlds per batch; envs.collect --mixed; workers then unused)
 
     c.model = ml_collections.ConfigDict()
     c.model.vision = "dinov3_convnext_base"   # dem_jax.vision.NAMES entry

@@ -10,6 +10,7 @@ timestamps and task / episode / frame indices. A world's episode ends at the ste
 Each kept episode stores one sampled *training* paraphrase as its task description (tasks.jsonl,
 episodes.jsonl) and the task name in ``annotation.human.task_name``.
 
+``--mixed`` collects every task from ONE env (a mixed batch, one compile for all: envs/collect_mixed.py).
 ``--workers N`` collects N tasks at once in threads (each task its own env, compiled programs and
 dataset; the same episodes as one at a time): the per-task XLA compiles, which dominate short runs
 on a GPU, then overlap each other and the other tasks' rollouts. The envs are built one at a time,
@@ -30,7 +31,6 @@ refuses to add episodes to a dataset recorded on another kitchen (their images w
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import sys
@@ -39,16 +39,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
-
 from dem_jax.argtypes import float_at_least, int_at_least, parsed_tasks
 from dem_jax.data.encoder_procs import EncoderProcesses
 from dem_jax.data.errors import DatasetError
-from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS, video_key
-from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json
-from dem_jax.data.video import PRESETS, Planes, rgb_to_planes
+from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json  # noqa: F401 - keys re-exported
+from dem_jax.data.video import PRESETS
 from dem_jax.data.writer import DatasetWriter, kitchen_features
-from envs.paraphrases import load_paraphrases
+from envs.recording import rollout_batch
 
 
 def _progress(total: int, initial: int, desc: str, position: int | None = None):
@@ -60,110 +57,6 @@ def _progress(total: int, initial: int, desc: str, position: int | None = None):
 def auto_pix_fmt(resolution: int) -> str:
     """yuv444p below 128 px (4:2:0 chroma costs small renders ~5 dB), yuv420p from 128 px on."""
     return "yuv444p" if resolution < 128 else "yuv420p"
-
-
-@functools.lru_cache(maxsize=None)
-def _planes_fn(pix_fmt: str):
-    """Jitted: uint8 RGB images [N, 2, H, W, 3] -> (the encoders' planes [N, 2, ...], RGB thumbnails [::4, ::4]),
-    computed where the images are (the GPU), so the host gets 1.5 bytes per pixel for yuv420p instead of 3 and
-    runs no libswscale conversion per frame (dem_jax.data.video.rgb_to_planes)."""
-    import jax
-    return jax.jit(lambda images: (rgb_to_planes(images, pix_fmt), images[:, :, ::4, ::4]))
-
-
-def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: int, seed: int,
-                  max_keep: int, on_commit=None, on_step=None,
-                  patience: float = 2.0, timing: dict | None = None, encode_pool=None,
-                  device_planes: bool = False) -> tuple[int, int]:
-    """Roll out one batch of ``env.num_worlds``-style worlds; commit up to ``max_keep`` successes.
-
-    Args:
-        env: object with ``reset(key)``, ``step(state, action)``, ``horizon``, ``instruction(state)``.
-        act: ``act(state, key) -> action [N, 12]`` (the expert, jitted by the caller).
-        rng_key: jax PRNG key of this batch. on_commit() / on_step(t, active): progress hooks.
-        patience: once at most a quarter of the worlds is still running and the step exceeds
-            ``patience`` x the longest episode kept in this batch, the stragglers are dropped
-            (they would mostly fail at the horizon); 0 runs every world to the horizon.
-        timing: if given, ``timing["sim_s"]`` / ``["record_s"]`` grow by the seconds spent in the expert and
-            env calls with their results' transfer to the host, and in recording (video encoding, commits).
-        encode_pool: an executor (``concurrent.futures``) that records the worlds' frames of a step in parallel
-            (each world has its own encoders, so its frames stay in order; PyAV releases the GIL while encoding);
-            None: one world after another. Commits stay in world order on the calling thread either way.
-        device_planes: convert the frames to the encoders' YUV planes where the env's images are (jax,
-            dem_jax.data.video.rgb_to_planes; within 1 of libswscale's values) and hand the recorders those: the
-            host gets 1.5 bytes per pixel instead of 3 and runs no conversion per frame. Off by default: on a CPU
-            it is slower (XLA's conversion competes with the encoders), and it is not yet timed on a GPU host.
-    Returns (worlds rolled out, episodes committed).
-    """
-    import jax
-
-    cams = [video_key(c) for c in DEFAULT_CAMERAS]
-    to_planes = _planes_fn(writer.features[cams[0]]["info"]["video.pix_fmt"]) if device_planes else None
-    paraphrases = load_paraphrases()[task]
-    reset_key, act_key = jax.random.split(rng_key)
-    state = env.reset(reset_key)
-    n = int(np.asarray(state.obs["state"]).shape[0])
-    env_texts = list(env.instruction(state))
-    recs = [writer.recorder() for _ in range(n)]
-    active = np.ones(n, bool)
-    kept, longest = 0, 0
-    try:
-        for t in range(int(env.horizon)):
-            t_sim = time.perf_counter()
-            action = act(state, jax.random.fold_in(act_key, t))
-            if to_planes is None:
-                images = np.asarray(state.obs["images"])
-            else:
-                planes, thumbs = (np.asarray(x) for x in to_planes(state.obs["images"]))
-            vec = np.asarray(state.obs["state"], np.float32)
-            action_np = np.asarray(action, np.float32)
-            state = env.step(state, action)
-            success = np.asarray(state.metrics["success"]).astype(bool)
-            done = np.asarray(state.done).astype(bool)
-            reward = np.asarray(state.reward, np.float32)
-            t_rec = time.perf_counter()
-            running = np.flatnonzero(active)
-
-            def add(i):
-                if to_planes is None:
-                    frames = {cams[0]: images[i, 0], cams[1]: images[i, 1]}
-                else:
-                    frames = {c: Planes(planes[i, j], thumbs[i, j]) for j, c in enumerate(cams)}
-                recs[i].add({**frames, STATE_KEY: vec[i], ACTION_KEY: action_np[i], "next.reward": reward[i],
-                             "next.done": bool(done[i] or success[i])})
-            if encode_pool is None:
-                for i in running:
-                    add(i)
-            else:
-                list(encode_pool.map(add, running))
-            for i in running:
-                if success[i] and kept < max_keep:
-                    rng = np.random.default_rng([seed, batch, i])
-                    phrase_id, text = paraphrases.instruction(rng, "train", env_texts[i])
-                    writer.commit(recs[i], text, {"task_name": task, "batch": batch, "world": int(i),
-                                                  "seed": seed, "paraphrase_index": phrase_id,
-                                                  "env_instruction": env_texts[i]})
-                    kept += 1
-                    longest = max(longest, t + 1)
-                    active[i] = False
-                    if on_commit:
-                        on_commit()
-                elif success[i] or done[i]:
-                    recs[i].discard()
-                    active[i] = False
-            if timing is not None:
-                timing["sim_s"] = timing.get("sim_s", 0.0) + t_rec - t_sim
-                timing["record_s"] = timing.get("record_s", 0.0) + time.perf_counter() - t_rec
-            if on_step:
-                on_step(t, int(active.sum()))
-            if not active.any() or kept >= max_keep:
-                break
-            if patience and kept and active.sum() * 4 <= n and t + 1 > patience * longest:
-                break
-    finally:
-        for i in np.flatnonzero(active):
-            recs[i].discard()
-    return n, kept
 
 
 def _step_hook(bar, batch: int, horizon: int):
@@ -298,7 +191,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--encode-procs", type=int_at_least(0), default=0,
                    help="processes running the video encoders, shared by all tasks (0: none, the encoders run in "
                         "the recording threads; the same files either way; docs/data.md)")
+    p.add_argument("--mixed", action="store_true",
+                   help="all tasks in ONE env and its compiled programs (one compile instead of one per task); "
+                        "--num-worlds is then the batch of all tasks together (envs/collect_mixed.py)")
     args = p.parse_args(argv)
+    if args.mixed and args.workers > 1:
+        p.error("--mixed collects every task in one env: --workers must be 1")
     import envs
     args.tasks = parsed_tasks(p, args.tasks, envs.TASKS)
     return args
@@ -348,8 +246,22 @@ def main(argv=None) -> int:
         print(json.dumps(summary), flush=True)
         return summary
 
+    def mixed():
+        from envs.collect_mixed import collect_mixed
+        env = envs.make(list(names), num_worlds=args.num_worlds, resolution=args.resolution, render=True)
+        summaries, timing = collect_mixed(
+            list(names), env, jax.jit(envs.expert(env).act), args.out, args.episodes, args.resolution,
+            seed=args.seed, crf=args.crf, pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
+            patience=args.patience, encode_pool=encode_pool, device_planes=args.device_planes, encoders=encoders)
+        for s in summaries:
+            print(json.dumps(s), flush=True)
+        return summaries, timing
+
+    timing = None   # the batches' sim_s / record_s: each task's summary has its own, except with --mixed
     try:
-        if args.workers == 1:
+        if args.mixed:
+            summaries, timing = mixed()
+        elif args.workers == 1:
             summaries = [one(x) for x in enumerate(names)]
         else:
             pool = ThreadPoolExecutor(max_workers=min(args.workers, len(names)))
@@ -369,7 +281,8 @@ def main(argv=None) -> int:
     print(json.dumps({"new_episodes": total, "seconds": round(wall, 1), "workers": args.workers,
                       "encode_threads": n_encode, "encode_procs": args.encode_procs,
                       "episodes_per_min": round(60 * total / max(wall, 1e-9), 2),
-                      **{k: round(sum(s[k] for s in summaries), 1) for k in ("sim_s", "record_s")}}))
+                      **{k: round(timing[k] if timing else sum(s[k] for s in summaries), 1)
+                         for k in ("sim_s", "record_s")}}))
     return 0
 
 

@@ -116,9 +116,10 @@ def generate_demos(config, tasks: list[str]) -> None:
     d, c = config.data, config.data.collect
     print(f"[data] no demonstrations for {tasks} under {d.dataset_dir}: collecting {c.episodes_per_task} "
           "per task with the scripted experts", flush=True)
+    mixed = bool(c.get("mixed", False))   # one env for all tasks: num_worlds per task, all in one batch
     rc = collect.main(["--tasks", ",".join(tasks), "--episodes", str(c.episodes_per_task),
                        "--out", str(d.dataset_dir), "--resolution", str(c.resolution),
-                       "--num-worlds", str(c.num_worlds), "--seed", str(c.seed),
-                       "--workers", str(c.get("workers", 1))])
+                       "--num-worlds", str(c.num_worlds * (len(tasks) if mixed else 1)), "--seed", str(c.seed),
+                       "--workers", str(1 if mixed else c.get("workers", 1))] + (["--mixed"] if mixed else []))
     if rc:
         raise RuntimeError(f"demonstration collection failed (envs.collect exit code {rc})")

@@ -1,0 +1,105 @@
+"""``envs.collect --mixed``: every task's demonstrations from ONE env and its compiled programs.
+
+The tasks share a mixed env (``envs.make(list_of_tasks)``: one kitchen model, one reset / step / expert program
+for all), so a collection compiles once instead of once per task. Each batch of ``num_worlds`` worlds is split
+over the tasks that still need episodes (world w does the w mod T'-th of those T' tasks); world w's episode
+goes to its task's dataset, ``<out>/<Task>``, with the layout, resume and crash safety of a per-task
+collection (envs/collect.py): every task's meta/collect.json holds the shared batch counter, so a re-run (mixed
+or not) never repeats a batch. The batches draw their keys from their own stream (``MIXED_STREAM``), not from
+the per-task ones, so a dataset may hold both kinds of batches without repeated layouts.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+from dem_jax.data.lerobot import atomic_write_text, read_json
+from dem_jax.data.writer import DatasetWriter, kitchen_features
+from envs.recording import record_batch
+
+MIXED_STREAM = 1 << 20   # jax.random.fold_in(PRNGKey(seed), MIXED_STREAM): the mixed batches' keys (task ids < it)
+
+
+def world_tasks(unfinished: list[str], n: int) -> list[str]:
+    """The task of each of ``n`` worlds: world w does ``unfinished[w mod len(unfinished)]``."""
+    if not unfinished:
+        raise ValueError("world_tasks: no task left")
+    return [unfinished[w % len(unfinished)] for w in range(n)]
+
+
+def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, resolution: int, seed: int = 0,
+                  crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast", max_batches: int | None = None,
+                  progress: bool = True, patience: float = 2.0, stop: threading.Event | None = None,
+                  encode_pool=None, device_planes: bool = False, encoders=None) -> tuple[list[dict], dict]:
+    """Collect ``tasks`` (the env's tasks, in its order) into ``<out>/<task>`` until each holds ``episodes``.
+
+    ``env`` is a mixed env over ``tasks`` whose ``reset(key, task_ids=...)`` takes each world's task index;
+    ``act`` its expert. The other arguments are :func:`envs.collect.collect_task`'s. Returns (one summary per
+    task as collect_task gives, without ``sim_s`` / ``record_s``; the batches' shared ``{"sim_s", "record_s"}``).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from envs.collect import _check_kitchen, _progress, _step_hook, auto_pix_fmt
+
+    if pix_fmt == "auto":
+        pix_fmt = auto_pix_fmt(resolution)
+    fps = 1.0 / float(getattr(env, "control_dt", 0.05))
+    feats = kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt)
+    writers = {t: DatasetWriter(Path(out) / t, feats, fps=fps, crf=crf, preset=preset, encoders=encoders)
+               for t in tasks}
+    kitchen = getattr(getattr(env, "kit", None), "fingerprint", None)
+    paths = {t: Path(out) / t / "meta" / "collect.json" for t in tasks}
+    saved = {t: read_json(p) if p.is_file() else {} for t, p in paths.items()}
+    worlds = {t: int(saved[t].get("worlds", 0)) for t in tasks}
+    next_batch = max(int(saved[t].get("next_batch", 0)) for t in tasks)
+    next_batch = max([next_batch] + [int(r.get("batch", -1)) + 1 for w in writers.values() for r in w.episodes])
+    for t, w in writers.items():
+        _check_kitchen(paths[t], str(saved[t].get("kitchen") or ""), kitchen, w.num_episodes, episodes)
+        if kitchen is not None and not w.num_episodes:
+            atomic_write_text(paths[t], json.dumps({**saved[t], "kitchen": kitchen}))
+    start = {t: w.num_episodes for t, w in writers.items()}
+    have = sum(min(v, episodes) for v in start.values())
+    bar = _progress(episodes * len(tasks), have, f"{len(tasks)} tasks, mixed") if progress else None
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), MIXED_STREAM)
+    index = {t: i for i, t in enumerate(tasks)}
+    timing, batches, t0 = {"sim_s": 0.0, "record_s": 0.0}, 0, time.time()
+    try:
+        while (max_batches is None or batches < max_batches) and not (stop is not None and stop.is_set()):
+            need = {t: episodes - w.num_episodes for t, w in writers.items() if w.num_episodes < episodes}
+            if not need:
+                break
+            n = int(env.num_worlds)
+            assigned = world_tasks(list(need), n)
+            reset_key, act_key = jax.random.split(jax.random.fold_in(base, next_batch))
+            state = env.reset(reset_key, task_ids=jnp.asarray([index[t] for t in assigned], jnp.int32))
+            kept = record_batch(env, act, state, act_key, assigned, {t: writers[t] for t in need}, need,
+                                next_batch, seed, on_commit=bar.update if bar else None,
+                                on_step=_step_hook(bar, next_batch, env.horizon), patience=patience,
+                                timing=timing, encode_pool=encode_pool, device_planes=device_planes)
+            for t in need:
+                worlds[t] += assigned.count(t)
+            next_batch += 1
+            batches += 1
+            for t, w in writers.items():   # every task's counter moves on: no batch number is used twice
+                atomic_write_text(paths[t], json.dumps({"next_batch": next_batch, "worlds": worlds[t],
+                                                        "episodes": w.num_episodes, "kitchen": kitchen}))
+            if bar:
+                bar.write(f"mixed batch {next_batch - 1}: kept {sum(kept.values())}/{n} over {len(need)} tasks; "
+                          f"{sum(w.num_episodes >= episodes for w in writers.values())}/{len(tasks)} tasks done", file=sys.stderr)
+    finally:
+        if bar:
+            bar.close()
+    seconds = time.time() - t0
+    summaries = []
+    for t, w in writers.items():
+        if w.num_episodes:
+            w.finalize()
+        new = w.num_episodes - start[t]
+        summaries.append({"task": t, "episodes": w.num_episodes, "new_episodes": new, "worlds": worlds[t],
+                          "seconds": round(seconds, 2), "episodes_per_min": round(60.0 * new / max(seconds, 1e-9), 2)})
+    return summaries, {k: round(v, 2) for k, v in timing.items()}
+

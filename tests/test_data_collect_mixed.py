@@ -1,0 +1,148 @@
+"""envs.collect --mixed (envs/collect_mixed.py) against a fake mixed env honouring the `envs` contract."""
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs import collect, collect_mixed
+
+from dem_jax.data import LeRobotDataset
+from dem_jax.data.video import decode_video
+
+TASKS = ("OpenDrawer", "CloseFridge", "OpenCabinet")
+
+
+class FakeMixedEnv:
+    """N worlds over ``tasks``; world i (task k) succeeds after 2 + k + seed mod 5 steps, its images and state
+    carry k (so a frame shows which task it belongs to)."""
+
+    horizon, control_dt = 12, 0.05
+
+    def __init__(self, tasks, num_worlds=6, resolution=16):
+        self.tasks, self.num_worlds, self.s, self.resets = list(tasks), num_worlds, resolution, []
+
+    def _state(self, info):
+        k, t = info["task_id"], info["step"]
+        img = np.broadcast_to((40 * k + 3 * t)[:, None, None, None, None], (self.num_worlds, 2, self.s, self.s, 3))
+        state = np.concatenate([k[:, None] + np.zeros((self.num_worlds, 15)), t[:, None] * 1.0], 1)
+        success = t >= info["goal"]
+        return {"obs": {"images": img.astype(np.uint8), "state": state.astype(np.float32)},
+                "reward": success.astype(np.float32), "done": success, "metrics": {"success": success},
+                "info": info}
+
+    def reset(self, key, task_ids=None):
+        k = np.arange(self.num_worlds) % len(self.tasks) if task_ids is None else np.asarray(task_ids)
+        seed = np.asarray(jax.random.randint(key, (self.num_worlds,), 0, 1000))
+        self.resets.append(k.copy())
+        return _State(**self._state({"task_id": k, "seed": seed, "goal": 2 + k + seed % 5,
+                                     "step": np.zeros(self.num_worlds, np.int64)}))
+
+    def step(self, state, action):
+        assert action.shape == (self.num_worlds, 12)
+        return _State(**self._state({**state.info, "step": state.info["step"] + 1}))
+
+    def instruction(self, state):
+        return [f"do task {self.tasks[k]}" for k in state.info["task_id"]]
+
+
+class _State:
+    def __init__(self, obs, reward, done, metrics, info):
+        self.obs, self.reward, self.done, self.metrics, self.info = obs, reward, done, metrics, info
+
+
+def fake_act(state, key):
+    return np.zeros((state.obs["state"].shape[0], 12), np.float32)
+
+
+def _rows(root):
+    return [json.loads(x) for x in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
+
+
+def _patch_registry(monkeypatch, made):
+    monkeypatch.setattr(envs, "TASKS", dict.fromkeys(TASKS, object), raising=False)
+
+    def make(task, **kw):
+        env = FakeMixedEnv(task if isinstance(task, list) else [task], kw["num_worlds"], kw["resolution"])
+        made.append(env)
+        return env
+
+    class Expert:
+        act = staticmethod(fake_act)
+    monkeypatch.setattr(envs, "make", make, raising=False)
+    monkeypatch.setattr(envs, "expert", lambda env: Expert(), raising=False)
+    monkeypatch.setattr(jax, "jit", lambda f: f)
+
+
+def test_one_env_fills_every_task_and_a_rerun_resumes(tmp_path, monkeypatch, capsys):
+    """One env for 3 tasks: each dataset gets its task's episodes (its frames and state say so), worlds move to
+    the tasks still short, and a re-run continues the shared batch counter without repeating a batch."""
+    made = []
+    _patch_registry(monkeypatch, made)
+    args = ["--tasks", "all", "--out", str(tmp_path), "--resolution", "16", "--num-worlds", "6", "--mixed"]
+    assert collect.main(args + ["--episodes", "4"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert len(made) == 1 and made[0].tasks == list(TASKS)   # one env for all tasks
+    assert [x["episodes"] for x in lines[:3]] == [4, 4, 4] and lines[-1]["new_episodes"] == 12
+    assert lines[-1]["sim_s"] >= 0 and "record_s" in lines[-1]
+    for k, task in enumerate(TASKS):
+        ds = LeRobotDataset(tmp_path / task)
+        assert ds.num_episodes == 4
+        rows = _rows(tmp_path / task)
+        assert {r["task_name"] for r in rows} == {task}
+        for i in range(4):
+            state = ds.read_lowdim(i, (collect.STATE_KEY,))[collect.STATE_KEY]
+            assert np.all(state[:, 0] == k)
+        frames = decode_video(next((tmp_path / task / "videos").rglob("episode_000000.mp4")))
+        assert abs(float(frames[0].mean()) - 40 * k) < 3
+    # a task that is done gets no more worlds: every reset after the first gives worlds only to tasks still short
+    first_done = [len({int(r["batch"]) for r in _rows(tmp_path / t)}) for t in TASKS]
+    assert max(first_done) >= 1
+    batches = sorted({int(r["batch"]) for t in TASKS for r in _rows(tmp_path / t)})
+    assert batches == list(range(len(made[0].resets)))
+    assert json.loads((tmp_path / "OpenDrawer" / "meta" / "collect.json").read_text())["next_batch"] == len(batches)
+    # resume with more episodes: new batches only, numbered on
+    assert collect.main(args + ["--episodes", "6"]) == 0
+    again = sorted({int(r["batch"]) for t in TASKS for r in _rows(tmp_path / t)})
+    assert again[:len(batches)] == batches and len(again) > len(batches)
+    for task in TASKS:
+        rows = _rows(tmp_path / task)
+        assert len(rows) == 6 and len({(r["batch"], r["world"]) for r in rows}) == 6
+
+
+def test_worlds_follow_the_tasks_still_short(tmp_path):
+    """With one task complete beforehand, the batches give all worlds to the other two (w mod 2)."""
+    env = FakeMixedEnv(TASKS, num_worlds=4)
+    collect_mixed.collect_mixed(["OpenDrawer"], FakeMixedEnv(["OpenDrawer"], 4), fake_act, tmp_path, 3, 16,
+                                progress=False)
+    summaries, timing = collect_mixed.collect_mixed(list(TASKS), env, fake_act, tmp_path, 3, 16, progress=False)
+    assert [s["new_episodes"] for s in summaries] == [0, 3, 3] and set(timing) == {"sim_s", "record_s"}
+    assert all(set(k.tolist()) <= {1, 2} for k in env.resets)
+    assert collect_mixed.world_tasks(["a", "b"], 5) == ["a", "b", "a", "b", "a"]
+    with pytest.raises(ValueError, match="no task left"):
+        collect_mixed.world_tasks([], 3)
+
+
+def test_mixed_refuses_workers(tmp_path):
+    with pytest.raises(SystemExit):
+        collect.parse_args(["--mixed", "--workers", "2", "--out", str(tmp_path)])
+
+
+@pytest.mark.parametrize("mixed", [False, True])
+def test_training_collects_mixed_when_configured(tmp_path, monkeypatch, mixed):
+    """data.collect.mixed: train.py's collection runs one env for the missing tasks with num_worlds per task."""
+    from dem_jax.training.config_loader import load_config
+    from dem_jax.training.data import generate_demos
+
+    seen = []
+    monkeypatch.setattr(collect, "main", lambda argv: seen.append(argv) or 0)
+    config = load_config("dem.py:mid")
+    config.data.dataset_dir = str(tmp_path)
+    config.data.collect.mixed = mixed
+    generate_demos(config, list(TASKS))
+    argv = seen[0]
+    worlds = int(argv[argv.index("--num-worlds") + 1])
+    assert ("--mixed" in argv) == mixed
+    assert worlds == config.data.collect.num_worlds * (3 if mixed else 1)
+    assert argv[argv.index("--workers") + 1] == ("1" if mixed else str(config.data.collect.workers))
