@@ -147,9 +147,12 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
   record)  # the host's recording cost alone (no simulator; needs the wheels installed): run J's best (a shared pool
     # of one thread per core, 67.5-68.0 s), the encoders in one process per core, both again with libx264's
     # ultrafast preset, and the processes with the frames converted to YUV on the GPU (runs I and J: docs/data.md)
+    # (RECORD_ROWS=N: the first N rows only)
     r="run timeout 150 python benchmarks/collect_record.py --worlds 128 --tasks 8" c=$(nproc)
-    $r --encode-threads $c; $r --encode-procs $c; $r --encode-procs $c --preset ultrafast
-    $r --encode-threads $c --preset ultrafast; $r --encode-procs $c --preset ultrafast --device-planes ;;
+    i=0; for row in "--encode-threads $c" "--encode-procs $c" "--encode-procs $c --preset ultrafast" \
+        "--encode-threads $c --preset ultrafast" "--encode-procs $c --preset ultrafast --device-planes"; do
+      if ((i++ < ${RECORD_ROWS:-5})); then $r $row; fi
+    done ;;
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"
