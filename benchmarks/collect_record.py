@@ -115,7 +115,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"{a.tasks - len(summaries)} task(s) failed (see above)")
     frames = a.tasks * frames_recorded(a.worlds, a.worlds)
     print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}, "
-          f"encode threads {a.encode_threads}, encode procs {a.encode_procs}, preset {a.preset}{', device planes' if a.device_planes else ''}: "
+          f"encode threads {a.encode_threads}, encode procs {a.encode_procs}, preset {a.preset}"
+          f"{', device planes' if a.device_planes else ''}: "
           f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
           f"record_s {[s['record_s'] for s in summaries]}, sim_s {[s['sim_s'] for s in summaries]}")
 

@@ -88,8 +88,9 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
                 atomic_write_text(paths[t], json.dumps({"next_batch": next_batch, "worlds": worlds[t],
                                                         "episodes": w.num_episodes, "kitchen": kitchen}))
             if bar:
+                done = sum(w.num_episodes >= episodes for w in writers.values())
                 bar.write(f"mixed batch {next_batch - 1}: kept {sum(kept.values())}/{n} over {len(need)} tasks; "
-                          f"{sum(w.num_episodes >= episodes for w in writers.values())}/{len(tasks)} tasks done", file=sys.stderr)
+                          f"{done}/{len(tasks)} tasks done", file=sys.stderr)
     finally:
         if bar:
             bar.close()

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dem_jax.data.video import DEFAULT_CRF, PIX_FMTS, PRESETS, VideoEncoder, planes_shape
+from dem_jax.data.video import DEFAULT_CRF, VideoEncoder, check_encoder_args, planes_shape
 
 _POLL_S = 0.5   # how often a writer waiting for a free slot checks that the process is alive
 
@@ -207,12 +207,7 @@ class EncoderProcesses:
                 crf: int = DEFAULT_CRF, preset: str = "veryfast", pix_fmt: str = "yuv420p",
                 threads: int = 1) -> RemoteEncoder:
         """A RemoteEncoder writing ``path`` (VideoEncoder's arguments, checked here)."""
-        if pix_fmt not in PIX_FMTS:
-            raise ValueError(f"VideoEncoder: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
-        if preset not in PRESETS:
-            raise ValueError(f"VideoEncoder: preset must be one of libx264's {PRESETS}, got {preset!r}")
-        if height % 2 or width % 2:
-            raise ValueError(f"VideoEncoder: H and W must be even, got {height}x{width}")
+        check_encoder_args(height, width, preset, pix_fmt)
         if height * width * 3 > self.frame_bytes:
             raise ValueError(f"EncoderProcesses: a {height}x{width} RGB frame needs {height * width * 3} bytes, "
                              f"the slots hold {self.frame_bytes}")

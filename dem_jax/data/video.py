@@ -40,6 +40,16 @@ def planes_shape(height: int, width: int, pix_fmt: str) -> tuple[int, ...]:
     return (height * 3 // 2, width) if pix_fmt == "yuv420p" else (3, height, width)
 
 
+def check_encoder_args(height: int, width: int, preset: str, pix_fmt: str) -> None:
+    """Raises ValueError unless a VideoEncoder can take these: a known pix_fmt and preset, even H and W."""
+    if pix_fmt not in PIX_FMTS:
+        raise ValueError(f"VideoEncoder: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
+    if preset not in PRESETS:
+        raise ValueError(f"VideoEncoder: preset must be one of libx264's {PRESETS}, got {preset!r}")
+    if height % 2 or width % 2:
+        raise ValueError(f"VideoEncoder: H and W must be even, got {height}x{width}")
+
+
 def rgb_to_planes(images, pix_fmt: str = "yuv420p"):
     """uint8 RGB [..., H, W, 3] -> the planes libx264 encodes (a jax.numpy function: jit it to run on the device).
 
@@ -83,12 +93,7 @@ class VideoEncoder:
     def __init__(self, path: str | os.PathLike, height: int, width: int, fps: float = 20.0,
                  crf: int = DEFAULT_CRF, preset: str = "veryfast", pix_fmt: str = "yuv420p",
                  threads: int = 1):
-        if pix_fmt not in PIX_FMTS:
-            raise ValueError(f"VideoEncoder: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
-        if preset not in PRESETS:
-            raise ValueError(f"VideoEncoder: preset must be one of libx264's {PRESETS}, got {preset!r}")
-        if height % 2 or width % 2:
-            raise ValueError(f"VideoEncoder: H and W must be even, got {height}x{width}")
+        check_encoder_args(height, width, preset, pix_fmt)
         self.shape, self.pix_fmt, self.count = (height, width, 3), pix_fmt, 0
         rate = Fraction(fps).limit_denominator(1000)
         self._container = av.open(str(path), mode="w", format="mp4")
