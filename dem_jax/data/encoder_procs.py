@@ -112,8 +112,12 @@ class _Worker:
         try:
             with self.send_lock:
                 self.cmd.send(msg)
-        except (BrokenPipeError, OSError) as e:
-            raise EncoderError(self.dead or f"encoder process {self.proc.pid} is gone") from e
+        except (BrokenPipeError, OSError) as e:   # it died; the reader thread may not have seen it yet
+            try:
+                code = self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                code = "none yet (its pipe is closed)"
+            raise EncoderError(self.dead or f"encoder process {self.proc.pid} exited with code {code}") from e
 
     def take_slot(self) -> int:
         while True:
