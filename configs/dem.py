@@ -158,7 +158,7 @@ def _tiny(c):
     c.data.collect.episodes_per_task = 10
     c.data.collect.resolution = 64
     c.data.collect.num_worlds = 10
-    c.data.collect.mixed = True        # both tasks from one env: one compile (CPU: ~1.5 min less)
+    c.data.collect.mixed = True        # both tasks from one env: one compile (CPU: 100.5 s vs 139.9 s)
     c.model.vision = "convnext_test"
     c.model.vision_dtype = "float32"   # bf16 is emulated (slow) on CPU
     c.model.language = "minilm"
