@@ -88,7 +88,7 @@ class _Worker:
                 elif msg[0] == "error":
                     self.errors.setdefault(msg[1], msg[2])
                 elif msg[0] == "closed":
-                    fut = self.pending.pop(msg[1])
+                    fut = self.pending.pop(msg[1], None) or Future()   # (no one waits: nothing to tell)
                     err = self.errors.pop(msg[1], None) or msg[2]
                     if err:
                         fut.set_exception(EncoderError(err))
