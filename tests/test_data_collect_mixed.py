@@ -20,8 +20,9 @@ class FakeMixedEnv:
 
     horizon, control_dt = 12, 0.05
 
-    def __init__(self, tasks, num_worlds=6, resolution=16):
+    def __init__(self, tasks, num_worlds=6, resolution=16, crash_at_call=None):
         self.tasks, self.num_worlds, self.s, self.resets = list(tasks), num_worlds, resolution, []
+        self.calls, self.crash_at_call = 0, crash_at_call
 
     def _state(self, info):
         k, t = info["task_id"], info["step"]
@@ -40,6 +41,9 @@ class FakeMixedEnv:
                                      "step": np.zeros(self.num_worlds, np.int64)}))
 
     def step(self, state, action):
+        self.calls += 1
+        if self.calls == self.crash_at_call:
+            raise KeyboardInterrupt("simulated crash")
         assert action.shape == (self.num_worlds, 12)
         return _State(**self._state({**state.info, "step": state.info["step"] + 1}))
 
@@ -122,6 +126,27 @@ def test_worlds_follow_the_tasks_still_short(tmp_path):
     assert collect_mixed.world_tasks(["a", "b"], 5) == ["a", "b", "a", "b", "a"]
     with pytest.raises(ValueError, match="no task left"):
         collect_mixed.world_tasks([], 3)
+
+
+def test_a_crash_mid_batch_loses_nothing_committed_and_a_rerun_completes(tmp_path):
+    """Ctrl-C in the middle of a mixed batch: the episodes committed before it stay (datasets readable, no partial
+    episode), and a re-run fills every task from new batches."""
+    env = FakeMixedEnv(TASKS, num_worlds=6, crash_at_call=5)
+    with pytest.raises(KeyboardInterrupt):
+        collect_mixed.collect_mixed(list(TASKS), env, fake_act, tmp_path, 4, 16, progress=False)
+    before = {t: _rows(tmp_path / t) for t in TASKS}
+    assert sum(map(len, before.values())) > 0   # some worlds succeeded before the crash (goals 2-8 steps)
+    for t in TASKS:   # as many parquet files / videos as committed episodes; an empty dataset holds none
+        assert len(list((tmp_path / t / "data").rglob("*.parquet"))) == len(before[t])
+        assert len(list((tmp_path / t / "videos").rglob("*.mp4"))) == 2 * len(before[t])
+        if before[t]:
+            assert LeRobotDataset(tmp_path / t).num_episodes == len(before[t])
+    summaries, _ = collect_mixed.collect_mixed(list(TASKS), FakeMixedEnv(TASKS, 6), fake_act, tmp_path, 4, 16,
+                                               progress=False)
+    assert [s["episodes"] for s in summaries] == [4, 4, 4]
+    for t in TASKS:
+        rows = _rows(tmp_path / t)
+        assert rows[:len(before[t])] == before[t] and min(int(r["batch"]) for r in rows[len(before[t]):]) >= 1
 
 
 def test_mixed_refuses_workers(tmp_path):
