@@ -17,7 +17,8 @@ on a GPU, then overlap each other and the other tasks' rollouts. The envs are bu
 and on a GPU Warp captures no CUDA graphs there (``graph_mode="none"``, envs/render.py): with captures,
 threads failed ("Warp CUDA error 901", H100, 2026-12-21). ``--encode-threads`` (default: one per
 core) records the worlds' frames of each step in parallel, in one pool shared by the tasks: a task's
-worlds each have their own encoders, so the files are the same as one world after another. ``--preset`` is
+worlds each have their own encoders, so the files are the same as one world after another; ``--encode-procs N``
+runs the encoders in N processes instead (dem_jax.data.encoder_procs; the same files). ``--preset`` is
 libx264's speed preset (ultrafast: less host time per frame, more bytes); ``--device-planes`` (opt-in) converts the
 frames to YUV with jax where the env's images are (docs/data.md).
 
