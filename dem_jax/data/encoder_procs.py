@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dem_jax.data.video import DEFAULT_CRF, VideoEncoder, check_encoder_args, planes_shape
+from dem_jax.data.video import DEFAULT_CRF, VideoEncoder, check_encoder_args, check_frame, planes_shape
 
 _POLL_S = 0.5   # how often a writer waiting for a free slot checks that the process is alive
 
@@ -150,18 +150,13 @@ class RemoteEncoder:
     def write(self, frame: np.ndarray) -> None:
         """Queue one uint8 [H, W, 3] RGB frame (checked here; encoded in the process)."""
         frame = np.asarray(frame)
-        if frame.dtype != np.uint8 or frame.shape != self.shape:
-            raise ValueError(f"VideoEncoder: frame must be uint8 {list(self.shape)}, got "
-                             f"{frame.dtype} {list(frame.shape)}")
+        check_frame(frame, self.shape, self.pix_fmt, planes=False)
         self._put("rgb", frame)
 
     def write_planes(self, planes: np.ndarray) -> None:
         """Queue one frame given as the encoder's planes (:func:`~dem_jax.data.video.rgb_to_planes`)."""
         planes = np.asarray(planes)
-        want = planes_shape(self.shape[0], self.shape[1], self.pix_fmt)
-        if planes.dtype != np.uint8 or planes.shape != want:
-            raise ValueError(f"VideoEncoder: {self.pix_fmt} planes must be uint8 {list(want)}, got "
-                             f"{planes.dtype} {list(planes.shape)}")
+        check_frame(planes, self.shape, self.pix_fmt, planes=True)
         self._put("planes", planes)
 
     def close(self) -> None:

@@ -50,6 +50,18 @@ def check_encoder_args(height: int, width: int, preset: str, pix_fmt: str) -> No
         raise ValueError(f"VideoEncoder: H and W must be even, got {height}x{width}")
 
 
+def check_frame(frame: np.ndarray, shape: tuple[int, int, int], pix_fmt: str, planes: bool) -> None:
+    """Raises ValueError unless ``frame`` is what an encoder of RGB ``shape`` [H, W, 3] takes: a uint8 RGB frame
+    of that shape, or (``planes``) the uint8 ``pix_fmt`` planes of one (:func:`planes_shape`)."""
+    if planes:
+        want = planes_shape(shape[0], shape[1], pix_fmt)
+        if frame.dtype != np.uint8 or frame.shape != want:
+            raise ValueError(f"VideoEncoder: {pix_fmt} planes must be uint8 {list(want)}, got "
+                             f"{frame.dtype} {list(frame.shape)}")
+    elif frame.dtype != np.uint8 or frame.shape != tuple(shape):
+        raise ValueError(f"VideoEncoder: frame must be uint8 {list(shape)}, got {frame.dtype} {list(frame.shape)}")
+
+
 def rgb_to_planes(images, pix_fmt: str = "yuv420p"):
     """uint8 RGB [..., H, W, 3] -> the planes libx264 encodes (a jax.numpy function: jit it to run on the device).
 
@@ -104,18 +116,13 @@ class VideoEncoder:
 
     def write(self, frame: np.ndarray) -> None:
         """Append one uint8 [H, W, 3] RGB frame."""
-        if frame.dtype != np.uint8 or frame.shape != self.shape:
-            raise ValueError(f"VideoEncoder: frame must be uint8 {list(self.shape)}, got "
-                             f"{frame.dtype} {list(frame.shape)}")
+        check_frame(frame, self.shape, self.pix_fmt, planes=False)
         self._encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24").reformat(
             format=self.pix_fmt, interpolation=_TO_YUV))
 
     def write_planes(self, planes: np.ndarray) -> None:
         """Append one frame given as the encoder's planes (:func:`rgb_to_planes` of an RGB frame)."""
-        want = planes_shape(self.shape[0], self.shape[1], self.pix_fmt)
-        if planes.dtype != np.uint8 or planes.shape != want:
-            raise ValueError(f"VideoEncoder: {self.pix_fmt} planes must be uint8 {list(want)}, got "
-                             f"{planes.dtype} {list(planes.shape)}")
+        check_frame(planes, self.shape, self.pix_fmt, planes=True)
         self._encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(planes), format=self.pix_fmt))
 
     def _encode(self, vf) -> None:

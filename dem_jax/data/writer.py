@@ -100,7 +100,7 @@ class EpisodeRecorder:
         f = writer.features
         make = writer.encoders.encoder if writer.encoders is not None else VideoEncoder
         self._enc = {k: make(self.tmp / f"{i}.mp4", f[k]["shape"][0], f[k]["shape"][1],
-                                     writer.fps, writer.crf, writer.preset, pix_fmt=f[k]["info"]["video.pix_fmt"])
+                             writer.fps, writer.crf, writer.preset, pix_fmt=f[k]["info"]["video.pix_fmt"])
                      for i, k in enumerate(writer.video_keys)}
         self._cols: dict[str, list] = {k: [] for k in writer.lowdim_keys}
         self.image_stats: dict[str, list[np.ndarray]] = {k: [] for k in writer.video_keys}
