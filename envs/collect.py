@@ -90,6 +90,29 @@ def _check_kitchen(state_path: Path, recorded: str | None, kitchen: str | None, 
           file=sys.stderr)
 
 
+def open_dataset(root: Path, env, features: dict, fps: float, crf: int, preset: str, encoders,
+                 episodes: int) -> tuple[DatasetWriter, Path, int, int, str | None]:
+    """A task's dataset at ``root``, opened (resumed) for collecting ``episodes``: (writer, its meta/collect.json,
+    the next batch number, the worlds rolled out so far, the env's kitchen fingerprint or None). Refuses a dataset
+    recorded on another kitchen (``_check_kitchen``); an empty one gets the fingerprint at once."""
+    writer = DatasetWriter(root, features, fps=fps, crf=crf, preset=preset, encoders=encoders)
+    state_path = root / "meta" / "collect.json"
+    saved = read_json(state_path) if state_path.is_file() else {}
+    next_batch = max([int(saved.get("next_batch", 0))] +
+                     [int(r.get("batch", -1)) + 1 for r in writer.episodes])
+    kitchen = getattr(getattr(env, "kit", None), "fingerprint", None)   # None: an env without a kitchen model
+    _check_kitchen(state_path, str(saved.get("kitchen") or ""), kitchen, writer.num_episodes, episodes)
+    if kitchen is not None and not writer.num_episodes:   # recorded before the first episode (a crash may follow)
+        atomic_write_text(state_path, json.dumps({**saved, "kitchen": kitchen}))
+    return writer, state_path, next_batch, int(saved.get("worlds", 0)), kitchen
+
+
+def save_progress(state_path: Path, next_batch: int, worlds: int, writer: DatasetWriter, kitchen: str | None) -> None:
+    """meta/collect.json after a batch: the next batch number, worlds rolled out, episodes, kitchen."""
+    atomic_write_text(state_path, json.dumps({"next_batch": next_batch, "worlds": worlds,
+                                              "episodes": writer.num_episodes, "kitchen": kitchen}))
+
+
 def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution: int,
                  seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
                  max_batches: int | None = None, progress: bool = True,
@@ -110,21 +133,12 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
     """
     import jax
 
-    root = Path(out) / task
     if pix_fmt == "auto":
         pix_fmt = auto_pix_fmt(resolution)
     fps = 1.0 / float(getattr(env, "control_dt", 0.05))
-    writer = DatasetWriter(root, kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt), fps=fps,
-                           crf=crf, preset=preset, encoders=encoders)
-    state_path = root / "meta" / "collect.json"
-    saved = read_json(state_path) if state_path.is_file() else {}
-    next_batch = max([int(saved.get("next_batch", 0))] +
-                     [int(r.get("batch", -1)) + 1 for r in writer.episodes])
-    worlds = int(saved.get("worlds", 0))
-    kitchen = getattr(getattr(env, "kit", None), "fingerprint", None)   # None: an env without a kitchen model
-    _check_kitchen(state_path, str(saved.get("kitchen") or ""), kitchen, writer.num_episodes, episodes)
-    if kitchen is not None and not writer.num_episodes:   # recorded before the first episode (a crash may follow)
-        atomic_write_text(state_path, json.dumps({**saved, "kitchen": kitchen}))
+    writer, state_path, next_batch, worlds, kitchen = open_dataset(
+        Path(out) / task, env, kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt), fps, crf, preset, encoders,
+        episodes)
     start_eps, t0 = writer.num_episodes, time.time()
     bar = _progress(episodes, min(start_eps, episodes), task, position) if progress else None
     base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
@@ -141,8 +155,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
             worlds += n
             next_batch += 1
             batches += 1
-            atomic_write_text(state_path, json.dumps({"next_batch": next_batch, "worlds": worlds,
-                                                      "episodes": writer.num_episodes, "kitchen": kitchen}))
+            save_progress(state_path, next_batch, worlds, writer, kitchen)
             if bar:
                 bar.write(f"{task}: batch {next_batch - 1}: kept {kept}/{n}; "
                           f"{writer.num_episodes} episodes from {worlds} worlds", file=sys.stderr)

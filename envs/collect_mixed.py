@@ -10,14 +10,12 @@ the per-task ones, so a dataset may hold both kinds of batches without repeated 
 """
 from __future__ import annotations
 
-import json
 import sys
 import threading
 import time
 from pathlib import Path
 
-from dem_jax.data.lerobot import atomic_write_text, read_json
-from dem_jax.data.writer import DatasetWriter, kitchen_features
+from dem_jax.data.writer import kitchen_features
 from envs.recording import record_batch
 
 MIXED_STREAM = 1 << 20   # jax.random.fold_in(PRNGKey(seed), MIXED_STREAM): the mixed batches' keys (task ids < it)
@@ -43,24 +41,18 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
     import jax
     import jax.numpy as jnp
 
-    from envs.collect import _check_kitchen, _progress, _step_hook, auto_pix_fmt
+    from envs.collect import _progress, _step_hook, auto_pix_fmt, open_dataset, save_progress
 
     if pix_fmt == "auto":
         pix_fmt = auto_pix_fmt(resolution)
     fps = 1.0 / float(getattr(env, "control_dt", 0.05))
     feats = kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt)
-    writers = {t: DatasetWriter(Path(out) / t, feats, fps=fps, crf=crf, preset=preset, encoders=encoders)
-               for t in tasks}
-    kitchen = getattr(getattr(env, "kit", None), "fingerprint", None)
-    paths = {t: Path(out) / t / "meta" / "collect.json" for t in tasks}
-    saved = {t: read_json(p) if p.is_file() else {} for t, p in paths.items()}
-    worlds = {t: int(saved[t].get("worlds", 0)) for t in tasks}
-    next_batch = max(int(saved[t].get("next_batch", 0)) for t in tasks)
-    next_batch = max([next_batch] + [int(r.get("batch", -1)) + 1 for w in writers.values() for r in w.episodes])
-    for t, w in writers.items():
-        _check_kitchen(paths[t], str(saved[t].get("kitchen") or ""), kitchen, w.num_episodes, episodes)
-        if kitchen is not None and not w.num_episodes:
-            atomic_write_text(paths[t], json.dumps({**saved[t], "kitchen": kitchen}))
+    opened = {t: open_dataset(Path(out) / t, env, feats, fps, crf, preset, encoders, episodes) for t in tasks}
+    writers = {t: o[0] for t, o in opened.items()}
+    paths = {t: o[1] for t, o in opened.items()}
+    next_batch = max(o[2] for o in opened.values())   # the batch counter the tasks share
+    worlds = {t: o[3] for t, o in opened.items()}
+    kitchen = opened[tasks[0]][4]
     start = {t: w.num_episodes for t, w in writers.items()}
     have = sum(min(v, episodes) for v in start.values())
     bar = _progress(episodes * len(tasks), have, f"{len(tasks)} tasks, mixed") if progress else None
@@ -85,8 +77,7 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
             next_batch += 1
             batches += 1
             for t, w in writers.items():   # every task's counter moves on: no batch number is used twice
-                atomic_write_text(paths[t], json.dumps({"next_batch": next_batch, "worlds": worlds[t],
-                                                        "episodes": w.num_episodes, "kitchen": kitchen}))
+                save_progress(paths[t], next_batch, worlds[t], w, kitchen)
             if bar:
                 done = sum(w.num_episodes >= episodes for w in writers.values())
                 bar.write(f"mixed batch {next_batch - 1}: kept {sum(kept.values())}/{n} over {len(need)} tasks; "
