@@ -253,7 +253,6 @@ class EncoderProcesses:
 def _serve(cmd: Connection, rep: Connection, ring: np.ndarray) -> None:
     """The process's loop: open / frame / close commands in order, replies for freed slots and closed files."""
     encoders: dict[int, VideoEncoder] = {}
-    shapes: dict[int, tuple] = {}
     failed: set[int] = set()
     rep.send(("ready",))
     while True:
@@ -268,20 +267,19 @@ def _serve(cmd: Connection, rep: Connection, ring: np.ndarray) -> None:
         try:
             if op == "open":
                 _, _, path, h, w, fps, crf, preset, pix_fmt, threads = msg
-                shapes[eid] = ((h, w, 3), planes_shape(h, w, pix_fmt))
                 encoders[eid] = VideoEncoder(Path(path), h, w, fps, crf, preset, pix_fmt, threads=threads)
             elif op == "frame":
                 slot, kind = msg[2], msg[3]
                 try:
-                    if eid in encoders:
-                        shape = shapes[eid][0 if kind == "rgb" else 1]
+                    enc = encoders.get(eid)   # None: its open failed (reported), the frame is dropped
+                    if enc is not None:
+                        shape = enc.shape if kind == "rgb" else planes_shape(enc.shape[0], enc.shape[1], enc.pix_fmt)
                         frame = ring[slot, :int(np.prod(shape))].reshape(shape)
-                        (encoders[eid].write if kind == "rgb" else encoders[eid].write_planes)(frame)
+                        (enc.write if kind == "rgb" else enc.write_planes)(frame)
                 finally:
                     rep.send(("free", slot))
             elif op == "close":
                 enc = encoders.pop(eid, None)
-                shapes.pop(eid, None)
                 if enc is not None:
                     enc.close()
                 rep.send(("closed", eid, None if enc is not None or eid in failed else "encoder was not opened"))
