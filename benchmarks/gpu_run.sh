@@ -119,6 +119,8 @@ PY
     # with the 8 threads; the datasets resume.
     t="python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.model.language_checkpoint=random --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False"
     t="$t --config.data.collect.episodes_per_task=${E2E_DEMOS:-30} --config.data.collect.num_worlds=${E2E_WORLDS:-40}"
+    # E2E_PROCS=N: the video encoders in N processes; E2E_PRESET: libx264's preset (veryfast)
+    t="$t --config.data.collect.encode_procs=${E2E_PROCS:-0} --config.data.collect.preset=${E2E_PRESET:-veryfast}"
     m=$([ "${E2E_MIXED:-1}" = 1 ] && echo True || echo False)
     run $t --config.data.collect.mixed=$m || compgen -G "/root/mid/checkpoints/[0-9]*" > /dev/null || run $t
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"

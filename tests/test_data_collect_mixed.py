@@ -171,3 +171,19 @@ def test_training_collects_mixed_when_configured(tmp_path, monkeypatch, mixed):
     assert ("--mixed" in argv) == mixed
     assert worlds == config.data.collect.num_worlds * (3 if mixed else 1)
     assert argv[argv.index("--workers") + 1] == ("1" if mixed else str(config.data.collect.workers))
+    assert "--encode-procs" not in argv and argv[argv.index("--preset") + 1] == "veryfast"
+
+
+def test_training_collection_passes_encoder_options(tmp_path, monkeypatch):
+    """data.collect.encode_procs / preset reach envs.collect's --encode-procs / --preset, which parses them."""
+    from dem_jax.training.config_loader import load_config
+    from dem_jax.training.data import generate_demos
+
+    seen = []
+    monkeypatch.setattr(collect, "main", lambda argv: seen.append(argv) or 0)
+    config = load_config("dem.py:mid")
+    config.data.dataset_dir = str(tmp_path)
+    config.data.collect.encode_procs, config.data.collect.preset = 3, "ultrafast"
+    generate_demos(config, list(TASKS))
+    args = collect.parse_args(seen[0])
+    assert (args.encode_procs, args.preset) == (3, "ultrafast")

@@ -120,6 +120,8 @@ def generate_demos(config, tasks: list[str]) -> None:
     rc = collect.main(["--tasks", ",".join(tasks), "--episodes", str(c.episodes_per_task),
                        "--out", str(d.dataset_dir), "--resolution", str(c.resolution),
                        "--num-worlds", str(c.num_worlds * (len(tasks) if mixed else 1)), "--seed", str(c.seed),
-                       "--workers", str(1 if mixed else c.get("workers", 1))] + (["--mixed"] if mixed else []))
+                       "--workers", str(1 if mixed else c.get("workers", 1)),
+                       "--preset", str(c.get("preset", "veryfast"))] + (["--mixed"] if mixed else [])
+                      + (["--encode-procs", str(c.encode_procs)] if c.get("encode_procs", 0) else []))
     if rc:
         raise RuntimeError(f"demonstration collection failed (envs.collect exit code {rc})")
