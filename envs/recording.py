@@ -4,7 +4,9 @@
 batch whose worlds may belong to several tasks (a mixed env, ``envs.collect --mixed``), each into its task's
 dataset. Per control step a world's recorder gets both camera images (uint8, or YUV planes converted on the
 device), the 16-D state, the 12-D action, reward / done; a world's episode is committed at the step after which
-``metrics["success"]`` first holds, or dropped at ``done`` / the horizon / by ``patience``.
+``metrics["success"]`` first holds, or dropped at ``done`` / the horizon / by ``patience``. The loop is pipelined:
+once step t's results are on the host, the expert call and env step t + 1 are dispatched (with their inputs'
+transfers to the host started), so the device computes while the host records step t (same calls, keys, files).
 """
 from __future__ import annotations
 
@@ -42,8 +44,9 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
         patience: once at most a quarter of the worlds is still running and the step exceeds
             ``patience`` x the longest episode kept in this batch, the stragglers are dropped
             (they would mostly fail at the horizon); 0 runs every world to the horizon.
-        timing: if given, ``timing["sim_s"]`` / ``["record_s"]`` grow by the seconds spent in the expert and
-            env calls with their results' transfer to the host, and in recording (video encoding, commits).
+        timing: if given, ``timing["sim_s"]`` / ``["record_s"]`` grow by the seconds the host waits for the
+            expert and env calls and their results' transfer (what the recording did not hide), and spends in
+            recording (video encoding, commits).
         encode_pool: an executor (``concurrent.futures``) that records the worlds' frames of a step in parallel
             (each world has its own encoders, so its frames stay in order; PyAV releases the GIL while encoding);
             None: one world after another. Commits stay in world order on the calling thread either way.
@@ -81,67 +84,94 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
     recs = [writers[tk].recorder() for tk in world_tasks]
     task_of = np.asarray(world_tasks)
     active = np.ones(n, bool)
+    unfinished = np.ones(n, bool)  # recorders neither committed nor discarded yet
     kept, longest = dict.fromkeys(writers, 0), dict.fromkeys(writers, 0)
+    horizon = int(env.horizon)
+
+    def dispatch(s, t):  # step t's inputs' transfers to the host and the step itself, all asynchronous
+        frames = (s.obs["images"],) if to_planes is None else to_planes(s.obs["images"])
+        action = act(s, jax.random.fold_in(act_key, t))
+        inputs = (*frames, s.obs["state"], action)
+        for x in inputs:
+            if hasattr(x, "copy_to_host_async"):  # a jax array (a test's env may hand numpy arrays)
+                x.copy_to_host_async()
+        return inputs, env.step(s, action)
+
+    def on_host(inputs):  # -> (frames of world i: a callable, state vectors, actions), waiting for the transfers
+        *frames, vec, action = (np.asarray(x) for x in inputs)
+        vec, action = vec.astype(np.float32, copy=False), action.astype(np.float32, copy=False)
+        if to_planes is None:
+            return lambda i: {cams[0]: frames[0][i, 0], cams[1]: frames[0][i, 1]}, vec, action
+        return lambda i: {c: Planes(frames[0][i, j], frames[1][i, j]) for j, c in enumerate(cams)}, vec, action
+
+    # Pipelined: once step t's results are on the host, step t + 1 is dispatched, and the device computes it
+    # while the host records step t (the same calls, keys and files as one step after another).
+    t_sim = time.perf_counter()
+    inputs, nxt = dispatch(state, 0)
     try:
-        for t in range(int(env.horizon)):
-            t_sim = time.perf_counter()
-            action = act(state, jax.random.fold_in(act_key, t))
-            if to_planes is None:
-                images = np.asarray(state.obs["images"])
-            else:
-                planes, thumbs = (np.asarray(x) for x in to_planes(state.obs["images"]))
-            vec = np.asarray(state.obs["state"], np.float32)
-            action_np = np.asarray(action, np.float32)
-            state = env.step(state, action)
-            success = np.asarray(state.metrics["success"]).astype(bool)
-            done = np.asarray(state.done).astype(bool)
-            reward = np.asarray(state.reward, np.float32)
-            t_rec = time.perf_counter()
+        for t in range(horizon):
+            frames, vec, action_np = on_host(inputs)
+            success = np.asarray(nxt.metrics["success"]).astype(bool)
+            done = np.asarray(nxt.done).astype(bool)
+            reward = np.asarray(nxt.reward, np.float32)
             running = np.flatnonzero(active)
+            commits, ended = [], []  # this step's decisions, applied after its frames are recorded
+            for i in running:
+                tk = world_tasks[i]
+                if success[i] and kept[tk] < max_keep[tk]:
+                    commits.append(i)
+                    kept[tk] += 1
+                    longest[tk] = max(longest[tk], t + 1)
+                    active[i] = False
+                elif success[i] or done[i]:
+                    ended.append(i)
+                    active[i] = False
+            dropped = []
+            for tk in writers:  # a task's quota met, or its last quarter running long past its longest kept episode
+                mine = task_of == tk
+                if kept[tk] >= max_keep[tk] or (patience and kept[tk] and (active & mine).sum() * 4 <= mine.sum()
+                                                and t + 1 > patience * longest[tk]):
+                    dropped += np.flatnonzero(active & mine).tolist()
+                    active &= ~mine
+            if active.any() and t + 1 < horizon:
+                inputs, nxt = dispatch(nxt, t + 1)
+            t_rec = time.perf_counter()
 
             def add(i):
-                if to_planes is None:
-                    frames = {cams[0]: images[i, 0], cams[1]: images[i, 1]}
-                else:
-                    frames = {c: Planes(planes[i, j], thumbs[i, j]) for j, c in enumerate(cams)}
-                recs[i].add({**frames, STATE_KEY: vec[i], ACTION_KEY: action_np[i], "next.reward": reward[i],
+                recs[i].add({**frames(i), STATE_KEY: vec[i], ACTION_KEY: action_np[i], "next.reward": reward[i],
                              "next.done": bool(done[i] or success[i])})
             if encode_pool is None:
                 for i in running:
                     add(i)
             else:
                 list(encode_pool.map(add, running))
-            for i in running:
-                tk = world_tasks[i]
-                if success[i] and kept[tk] < max_keep[tk]:
+            committing = set(commits)
+            for i in sorted(commits + ended):  # in world order, as the episode indices were given before
+                if i in committing:
+                    tk = world_tasks[i]
                     rng = np.random.default_rng([seed, batch, i])
                     phrase_id, text = paraphrases[tk].instruction(rng, "train", env_texts[i])
                     writers[tk].commit(recs[i], text, {"task_name": tk, "batch": batch, "world": int(i),
                                                        "seed": seed, "paraphrase_index": phrase_id,
                                                        "env_instruction": env_texts[i]})
-                    kept[tk] += 1
-                    longest[tk] = max(longest[tk], t + 1)
-                    active[i] = False
                     if on_commit:
                         on_commit()
-                elif success[i] or done[i]:
+                else:
                     recs[i].discard()
-                    active[i] = False
-            for tk in writers:  # a task's quota met, or its last quarter running long past its longest kept episode
-                mine = task_of == tk
-                if kept[tk] >= max_keep[tk] or (patience and kept[tk] and (active & mine).sum() * 4 <= mine.sum()
-                                                and t + 1 > patience * longest[tk]):
-                    for i in np.flatnonzero(active & mine):
-                        recs[i].discard()
-                    active &= ~mine
+                unfinished[i] = False
+            for i in dropped:
+                recs[i].discard()
+                unfinished[i] = False
+            t_end = time.perf_counter()
             if timing is not None:
                 timing["sim_s"] = timing.get("sim_s", 0.0) + t_rec - t_sim
-                timing["record_s"] = timing.get("record_s", 0.0) + time.perf_counter() - t_rec
+                timing["record_s"] = timing.get("record_s", 0.0) + t_end - t_rec
+            t_sim = t_end
             if on_step:
                 on_step(t, int(active.sum()))
             if not active.any():
                 break
     finally:
-        for i in np.flatnonzero(active):
+        for i in np.flatnonzero(unfinished):
             recs[i].discard()
     return kept

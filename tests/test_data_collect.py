@@ -136,6 +136,25 @@ def test_patience_drops_stragglers(tmp_path):
     assert env.calls == 3
 
 
+def test_the_next_step_is_dispatched_before_a_steps_frames_are_recorded(tmp_path, monkeypatch):
+    """The recording is pipelined: step t + 1 goes to the env (the device) before the host records step t."""
+    from dem_jax.data.writer import EpisodeRecorder
+    added, at_step, add = [0], [], EpisodeRecorder.add
+    monkeypatch.setattr(EpisodeRecorder, "add", lambda self, step: (added.__setitem__(0, added[0] + 1),
+                                                                    add(self, step))[1])
+
+    class Env(FakeEnv):
+        def step(self, state, action):
+            at_step.append(added[0])  # frames recorded when step len(at_step) is dispatched
+            return super().step(state, action)
+    env = Env(goals=[3, 4, 3, 50])
+    s = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=10, resolution=16, progress=False,
+                             patience=0, max_batches=1)
+    # one step after another would give [0, 4, 8, 12, 14, ...]: worlds 0 and 2 end after step 2, world 1 after 3
+    assert at_step[:5] == [0, 0, 4, 8, 12] and len(at_step) == FakeEnv.horizon and s["episodes"] == 3
+    assert added[0] == 3 + 4 + 3 + FakeEnv.horizon
+
+
 def test_cli_runs_all_tasks_of_the_registry(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(envs, "TASKS", {"OpenDrawer": object, "CloseFridge": object}, raising=False)
     monkeypatch.setattr(envs, "make", lambda task, **kw: FakeEnv(kw["num_worlds"], kw["resolution"]),

@@ -131,7 +131,7 @@ def test_worlds_follow_the_tasks_still_short(tmp_path):
 def test_a_crash_mid_batch_loses_nothing_committed_and_a_rerun_completes(tmp_path):
     """Ctrl-C in the middle of a mixed batch: the episodes committed before it stay (datasets readable, no partial
     episode), and a re-run fills every task from new batches."""
-    env = FakeMixedEnv(TASKS, num_worlds=6, crash_at_call=5)
+    env = FakeMixedEnv(TASKS, num_worlds=6, crash_at_call=6)  # step 5 is dispatched before step 4 is recorded
     with pytest.raises(KeyboardInterrupt):
         collect_mixed.collect_mixed(list(TASKS), env, fake_act, tmp_path, 4, 16, progress=False)
     before = {t: _rows(tmp_path / t) for t in TASKS}
