@@ -193,6 +193,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="auto: yuv444p below 128 px (chroma subsampling costs small renders "
                         "~5 dB PSNR), else yuv420p (the Kitchen-Demos format; 2x faster decode)")
     p.add_argument("--max-batches", type=int_at_least(1), default=None, help="stop each task after N batches")
+    p.add_argument("--max-minutes", type=float_at_least(0.0, strict=True), default=None,
+                   help="start no new batch after this many minutes (the batches in flight finish and the "
+                        "summaries print; a re-run resumes)")
     p.add_argument("--patience", type=float_at_least(0.0), default=2.0,
                    help="drop the last quarter of a batch's worlds once they run longer than this "
                         "factor x the batch's longest kept episode (0: run all to the horizon)")
@@ -241,9 +244,17 @@ def main(argv=None) -> int:
     encode_pool = ThreadPoolExecutor(max_workers=n_encode, thread_name_prefix="encode") if n_encode > 1 else None
     encoders = (EncoderProcesses(args.encode_procs, args.resolution * args.resolution * 3)
                 if args.encode_procs else None)
+    timed_out = threading.Event()   # --max-minutes passed: no task starts a new batch (nor a task its first)
+    timer = (threading.Timer(60 * args.max_minutes, lambda: (timed_out.set(), stop.set()))
+             if args.max_minutes else None)
+    if timer is not None:
+        timer.daemon = True
+        timer.start()
 
     def one(i_task):
         i, task = i_task
+        if timed_out.is_set():
+            return None
         with build_lock:
             env = envs.make(task, num_worlds=args.num_worlds, resolution=args.resolution, render=True,
                             graph_mode=graph_mode)
@@ -266,7 +277,8 @@ def main(argv=None) -> int:
         summaries, timing = collect_mixed(
             list(names), env, jax.jit(envs.expert(env).act), args.out, args.episodes, args.resolution,
             seed=args.seed, crf=args.crf, pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
-            patience=args.patience, encode_pool=encode_pool, device_planes=args.device_planes, encoders=encoders)
+            patience=args.patience, stop=stop, encode_pool=encode_pool, device_planes=args.device_planes,
+            encoders=encoders)
         for s in summaries:
             print(json.dumps(s), flush=True)
         return summaries, timing
@@ -286,14 +298,18 @@ def main(argv=None) -> int:
                 stop.set()
                 pool.shutdown(wait=True, cancel_futures=True)
     finally:
+        if timer is not None:
+            timer.cancel()
         if encode_pool is not None:
             encode_pool.shutdown(wait=True)
         if encoders is not None:
             encoders.close()
+    summaries = [s for s in summaries if s is not None]   # tasks that --max-minutes left unstarted: none
     total = sum(s["new_episodes"] for s in summaries)
     wall = time.time() - t0
     print(json.dumps({"new_episodes": total, "seconds": round(wall, 1), "workers": args.workers,
                       "encode_threads": n_encode, "encode_procs": args.encode_procs,
+                      "stopped_by_time": timed_out.is_set(),
                       "episodes_per_min": round(60 * total / max(wall, 1e-9), 2),
                       **{k: round(timing[k] if timing else sum(s[k] for s in summaries), 1)
                          for k in ("sim_s", "record_s")}}))
