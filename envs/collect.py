@@ -23,7 +23,8 @@ libx264's speed preset (ultrafast: less host time per frame, more bytes); ``--de
 frames to YUV with jax where the env's images are (docs/data.md).
 
 Resumable: a re-run continues from the episodes already committed; batch numbers (hence seeds)
-continue from meta/collect.json and the stored episodes, so no episode is repeated. Finished tasks
+continue from meta/collect.json and the stored episodes, so no episode is repeated (``--max-minutes``
+ends a run early on purpose: no batch starts after it, the summaries print). Finished tasks
 get meta/stats.json. Everything the env must provide is the `envs` contract of docs/interfaces.md.
 meta/collect.json also records the kitchen model's fingerprint (`kitchen_mjcf.Kitchen.fingerprint`): a re-run
 refuses to add episodes to a dataset recorded on another kitchen (their images would not match), and
