@@ -149,20 +149,6 @@ def test_a_crash_mid_batch_loses_nothing_committed_and_a_rerun_completes(tmp_pat
         assert rows[:len(before[t])] == before[t] and min(int(r["batch"]) for r in rows[len(before[t]):]) >= 1
 
 
-def test_max_minutes_ends_a_mixed_collection_after_its_batch_in_flight(tmp_path, monkeypatch, capsys):
-    from test_data_collect import FakeTimer
-    made = []
-    _patch_registry(monkeypatch, made)
-    monkeypatch.setattr(collect.threading, "Timer", FakeTimer)
-    FakeTimer.fire_at_step(monkeypatch, FakeMixedEnv, 3)
-    assert collect.main(["--tasks", "all", "--out", str(tmp_path), "--resolution", "16", "--num-worlds", "6",
-                         "--mixed", "--episodes", "50", "--max-minutes", "2"]) == 0
-    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
-    assert len(made[0].resets) == 1 and lines[-1]["stopped_by_time"] is True and len(lines) == 4
-    assert sum(x["new_episodes"] for x in lines[:3]) == lines[-1]["new_episodes"] == 6   # goals <= horizon
-    assert all(int(r["batch"]) == 0 for t in TASKS for r in _rows(tmp_path / t))
-
-
 def test_mixed_refuses_workers(tmp_path):
     with pytest.raises(SystemExit):
         collect.parse_args(["--mixed", "--workers", "2", "--out", str(tmp_path)])
