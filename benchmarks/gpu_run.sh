@@ -126,7 +126,11 @@ PY
     run $t --config.data.collect.mixed=$m || compgen -G "/root/mid/checkpoints/[0-9]*" > /dev/null || run $t
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
     n=${E2E_EPISODES:-50}
-    run timeout 900 python evaluate.py --checkpoint /root/mid --tasks all --episodes $n --num-envs $n --resolution 128 --videos 1 --one-program --out /root/mid/eval
+    # --one-program has not yet finished on a GPU (run E, before the split loop): if it fails (not by its time
+    # limit), the shared programs (run H's form) evaluate instead
+    e="python evaluate.py --checkpoint /root/mid --tasks all --episodes $n --num-envs $n --resolution 128 --videos 1 --out /root/mid/eval"
+    run timeout 900 $e --one-program; rc=$?
+    [ $rc != 0 ] && [ $rc != 124 ] && [ $rc != 137 ] && run timeout 900 $e
     cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;
   bg-e2e)
     bash benchmarks/gpu_run.sh install
