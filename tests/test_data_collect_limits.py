@@ -9,7 +9,8 @@ from envs import collect
 
 
 class FakeTimer:
-    """threading.Timer stand-in: ``fire()`` runs the callback of the last one started (the test says when)."""
+    """threading.Timer stand-in that never fires by itself: :meth:`fire_at_step` runs the last started one's
+    callback at a chosen env step (so the test, not the clock, says when the time is up)."""
     started = []
 
     def __init__(self, seconds, fn):
@@ -57,6 +58,7 @@ def test_max_minutes_ends_after_the_batch_in_flight(tmp_path, monkeypatch, capsy
 
 
 def test_max_minutes_ends_a_mixed_collection_after_its_batch_in_flight(tmp_path, monkeypatch, capsys):
+    """--mixed --max-minutes: the one env's batch in flight finishes (its episodes kept), no second batch starts."""
     made = []
     _patch_registry(monkeypatch, made)
     monkeypatch.setattr(collect.threading, "Timer", FakeTimer)
