@@ -68,6 +68,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="MP4s of the first k episodes per task (0: none)")
     p.add_argument("--no-time-policy", action="store_true", help="skip in-loop policy latency callbacks")
     p.add_argument("--out", default=None, help="output dir (default: <checkpoint>/eval or runs/eval_<policy>)")
+    p.add_argument("--compile-only", action="store_true",
+                   help="compile the programs of this evaluation into the persistent compilation cache "
+                        "(DEM_JAX_CACHE) and exit without rolling out: a later run with the same options loads "
+                        "them (e.g. started beside the training run, from its first checkpoint)")
     p.add_argument("--overwrite", action="store_true",
                    help="re-run every task, also those whose results <out>/tasks/<Task>.json has from a run with "
                         "the same policy and settings (default: keep them)")
@@ -131,6 +135,21 @@ def main(argv=None) -> int:
                 "seed": args.seed, "seed_offset": seed_offset, "videos": args.videos,
                 "time_policy": not args.no_time_policy, "one_program": args.one_program,
                 "program_tasks": names if args.one_program else None, "kitchen": kitchen_fingerprint()}
+    common = dict(tasks=names, episodes=args.episodes, num_envs=args.num_envs, resolution=args.resolution,
+                  replan=args.replan, max_steps=args.max_steps, seed=args.seed, seed_offset=seed_offset,
+                  video_dir=out / "videos" if args.videos else None, video_episodes=args.videos,
+                  time_policy=not args.no_time_policy, compile_workers=args.compile_workers,
+                  one_program=args.one_program, shared_programs=not args.program_per_task, progress=True)
+
+    def run(**more) -> dict:
+        try:
+            return evaluate(policy, **common, **more)
+        except ValueError as e:
+            sys.exit(f"evaluate.py: {e}")
+    if args.compile_only:
+        result = run(compile_only=True)
+        print(json.dumps({"compiled": result["compiled"], "totals": result["totals"]}))
+        return 0
     done = {}
     if not args.overwrite:
         done, skipped = load_done(out, names, settings)
@@ -142,16 +161,7 @@ def main(argv=None) -> int:
         for task in done:
             print(f"[eval] {task}: kept from {task_file(out, task)} (same policy and settings; --overwrite "
                   "re-runs it)")
-    try:
-        result = evaluate(policy, tasks=names, episodes=args.episodes, num_envs=args.num_envs,
-                          resolution=args.resolution, replan=args.replan, max_steps=args.max_steps,
-                          seed=args.seed, seed_offset=seed_offset, video_dir=out / "videos" if args.videos else None,
-                          video_episodes=args.videos, time_policy=not args.no_time_policy,
-                          compile_workers=args.compile_workers, one_program=args.one_program, done=done,
-                          shared_programs=not args.program_per_task,
-                          on_task=lambda task, entry: save_task(out, task, entry, settings), progress=True)
-    except ValueError as e:
-        sys.exit(f"evaluate.py: {e}")
+    result = run(done=done, on_task=lambda task, entry: save_task(out, task, entry, settings))
     if args.checkpoint:
         result["training_data"] = train_data   # the training datasets' kitchens (None: not recorded)
         result["warnings"] = [warning] if warning else []

@@ -123,12 +123,22 @@ PY
     # E2E_PROCS=N: the video encoders in N processes; E2E_PRESET: libx264's preset (veryfast)
     t="$t --config.data.collect.encode_procs=${E2E_PROCS:-0} --config.data.collect.preset=${E2E_PRESET:-veryfast}"
     m=$([ "${E2E_MIXED:-1}" = 1 ] && echo True || echo False)
-    run $t --config.data.collect.mixed=$m || compgen -G "/root/mid/checkpoints/[0-9]*" > /dev/null || run $t
-    cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
     n=${E2E_EPISODES:-50}
+    e="python evaluate.py --checkpoint /root/mid --tasks all --episodes $n --num-envs $n --resolution 128 --videos 1 --out /root/mid/eval"
+    # The evaluation's programs compile beside the training (E2E_PRECOMPILE=0: not), from its first finished
+    # checkpoint, into the same persistent cache (evaluate.py --compile-only; GPU memory on demand from what the
+    # training left), so the evaluation after it loads them instead of compiling (run H: 132 s cold, 17.5 s loaded)
+    ck() { ls /root/mid/checkpoints 2>/dev/null | grep -qx '[0-9][0-9]*'; }  # a finished one (not a tmp dir)
+    rm -f /root/work/e2e_trained
+    [ "${E2E_PRECOMPILE:-1}" = 1 ] && (until ck || [ -e /root/work/e2e_trained ]; do sleep 10; done
+      if ck; then say "compiling the evaluation beside the training"
+        XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 900 $e --one-program --compile-only > "$OUT/precompile.log" 2>&1
+        say "precompile exit $?"; fi) &
+    run $t --config.data.collect.mixed=$m || ck || run $t
+    touch /root/work/e2e_trained; wait  # the precompile, if it still runs
+    cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"
     # --one-program has not yet finished on a GPU (run E, before the split loop): if it fails (not by its time
     # limit), the shared programs (run H's form) evaluate instead
-    e="python evaluate.py --checkpoint /root/mid --tasks all --episodes $n --num-envs $n --resolution 128 --videos 1 --out /root/mid/eval"
     run timeout 900 $e --one-program; rc=$?
     [ $rc != 0 ] && [ $rc != 124 ] && [ $rc != 137 ] && run timeout 900 $e
     cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;

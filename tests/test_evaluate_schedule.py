@@ -141,3 +141,40 @@ def test_max_steps_caps_each_task_at_its_horizon_in_both_forms(shared):
     with pytest.raises(ValueError, match="max_steps=0"):
         runner.evaluate("zero", tasks=TASKS[:2], episodes=2, num_envs=2, resolution=16, cache=_Cache(), log=None,
                         max_steps=0, shared_programs=shared)
+
+
+@pytest.mark.parametrize("shared,workers", [(True, 1), (False, 1), (False, 2)])
+def test_compile_only_compiles_the_evaluations_programs_and_rolls_nothing_out(shared, workers):
+    """evaluate(compile_only=True) compiles the programs the evaluation with the same options runs (the shared env's
+    once, by its first task; else each task's), rolls nothing out and saves nothing; the evaluation after it, with
+    the same cache, compiles nothing more (with the persistent cache, a later process loads them the same way)."""
+    cache, saved = _Cache(), []
+    kw = dict(tasks=TASKS, episodes=4, num_envs=2, resolution=16, cache=cache, log=None, compile_workers=workers,
+              shared_programs=shared)
+    res = runner.evaluate("zero", **kw, compile_only=True, on_task=lambda t, e: saved.append(t))
+    ev = list(cache.events)
+    programs = [tuple(TASKS)] if shared else TASKS
+    assert list(res["compiled"]) == (TASKS[:1] if shared else TASKS) and not saved and "tasks" not in res
+    assert sorted(t for what, t in ev if what == "compile") == sorted(programs)
+    assert not [e for e in ev if e[0] == "run"] and res["totals"]["compile_s"] == 0.25 * len(programs)
+    assert all(e["setup_s"] >= 0 and e["policy_compile_s"] == 0.125 for e in res["compiled"].values())
+    full = runner.evaluate("zero", **kw)
+    assert list(full["tasks"]) == TASKS and not [e for e in cache.events[len(ev):] if e[0] == "compile"]
+    assert len([e for e in cache.events[len(ev):] if e[0] == "run"]) == 2 * len(TASKS)
+
+
+def test_compile_only_with_one_program_compiles_it_once():
+    cache = _Cache()
+    shared_env = cache.env
+
+    def env(task, num_worlds, *rest):  # the mixed batch of one_program: world w does task w mod T
+        e = shared_env(task, num_worlds, *rest)
+        e.layout_seeds = lambda key, n: np.arange(n)
+        e.reset = lambda key, seeds=None: cache.events.append(("reset", task)) or task
+        e.instruction = lambda state: [envs.TASKS[task[w % len(task)]]().instruction(0) for w in range(num_worlds)]
+        return e
+    cache.env = env
+    res = runner.evaluate("zero", tasks=TASKS, episodes=4, num_envs=2, resolution=16, cache=cache, log=None,
+                          one_program=True, compile_only=True, on_task=lambda t, e: pytest.fail("saved"))
+    assert list(res["compiled"]) == TASKS[:1] and res["config"]["one_program"]
+    assert [e for e in cache.events if e[0] in ("compile", "run")] == [("compile", tuple(TASKS))]

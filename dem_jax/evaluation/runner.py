@@ -39,6 +39,7 @@ from dem_jax.argtypes import task_names
 from dem_jax.evaluation import report
 from dem_jax.evaluation.policies import REFERENCE_POLICIES, PolicyFn, reference_policy
 from dem_jax.evaluation.policy_program import PolicyPrograms
+from dem_jax.evaluation.progress import Progress
 from dem_jax.evaluation.rollout import Rollout
 from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET
 
@@ -113,7 +114,7 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
              log: Callable[[str], None] | None = print, compile_workers: int = 1,
              one_program: bool = False, done: Mapping[str, dict] | None = None,
              on_task: Callable[[str, dict], None] | None = None, progress: bool = False,
-             shared_programs: bool = True) -> dict:
+             shared_programs: bool = True, compile_only: bool = False) -> dict:
     """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
 
     Args:
@@ -137,6 +138,10 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       on_task: called as ``on_task(task, entry)`` once each task's entry is final (to save it).
       progress: a tqdm bar (stderr) over all episodes, updated per batch, naming the task and whether it is
         compiling or rolling out; ``log`` lines are then written above it.
+      compile_only: set up and compile the programs this evaluation runs (into JAX's persistent compilation
+        cache, where one is set: a later evaluation with the same settings loads them) and roll nothing out.
+        Returns ``{"policy", "config", "compiled": {task: {setup_s, compile_s, policy_compile_s}}, "totals":
+        {"compile_s", "elapsed_s"}}``; with shared programs or one program only the first task is set up.
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
     stderr, mean_length, policy_ms_median/mean, setup_s (env, batch 0's reset + instructions, with their compiles;
     not in it when lowered ahead), compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
@@ -166,19 +171,22 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
 
     # the params every compiled program gets: through PolicyFn.prepare once per evaluation
     prepared = policy.program_params(params) if isinstance(policy, PolicyFn) else params
-    done = {t: dict(done[t]) for t in names if t in (done or {})}
+    done = {t: dict(done[t]) for t in names if t in (done or {}) and not compile_only}
     todo = [t for t in names if t not in done]  # tasks evaluated one program each
-    bar = _Progress(len(names) * episodes, len(done) * episodes, log, enabled=progress)
+    bar = Progress(len(names) * episodes, len(done) * episodes, log, enabled=progress)
     log = bar.write
     if one_program and len(todo) > 1:
         per_task = _one_program(policy, todo, episodes, n, resolution, replan, max_steps, seed, seed_offset,
-                                prepared, video_dir, k_video, time_policy, cache, render, label, log, bar)
+                                prepared, video_dir, k_video, time_policy, cache, render, label, log, bar,
+                                compile_only)
         for task in todo:
-            if on_task is not None:
+            if on_task is not None and not compile_only:
                 on_task(task, per_task[task])
         todo = []
 
     group = tuple(names) if shared_programs and len(todo) > 1 else None  # the env all tasks share, if any
+    if compile_only and group:
+        todo = todo[:1]  # the first task compiles the programs every task shares
 
     def setup(task):
         env_key = (group or task, n, resolution, seed_offset, render)
@@ -236,6 +244,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                     fresh = task in pending or not ro.compiled  # shared programs: 0 s after the first task
                     compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
                     compile_s, policy_s = (compile_s, ro.policy_compile_s) if fresh else (0.0, 0.0)
+                    if compile_only:
+                        break
                 bar.phase(task, f"batch {b + 1}/{batches}")
                 out = ro(p, state0, lang, k_roll)
                 keep = min(n, episodes - b * n)
@@ -249,7 +259,11 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
                 wall += out["wall_s"]
                 steps += out["world_steps"]
                 if b == 0 and k_video:
-                    task_videos = _write_videos(video_dir, task, out, range(k_video), instr, env.control_dt)
+                    from dem_jax.evaluation.video import write_task_videos
+                    task_videos = write_task_videos(video_dir, task, out, range(k_video), instr, env.control_dt)
+            if compile_only:
+                per_task[task] = _compiled_entry(setup_s, compile_s, policy_s, ro)
+                continue
             per_task[task] = _task_entry(task, succ, length, seeds, texts, slots, lat, compile_s, wall, steps, n,
                                          batches, ro.replan)
             per_task[task]["videos"] = task_videos
@@ -262,20 +276,30 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         if pool is not None:
             pool.shutdown(cancel_futures=True)
         bar.close()
-    per_task = {t: done[t] if t in done else per_task[t] for t in names}
-    videos = [v for e in per_task.values() for v in e.get("videos", [])]
-    summary = report.summarize(per_task, envs.CATEGORIES)
-    wall = sum(e["wall_s"] for e in per_task.values())
-    steps = sum(e["world_steps"] for e in per_task.values())
-    totals = {"wall_s": wall, "compile_s": sum(e["compile_s"] for e in per_task.values()),
-              "world_steps": steps, "steps_per_s": steps / wall if wall > 0 else None,
-              "elapsed_s": time.perf_counter() - t_all}
+    if not compile_only:
+        per_task = {t: done[t] if t in done else per_task[t] for t in names}
     config = {"episodes": episodes, "num_envs": n, "resolution": resolution,
               "replan": next(iter(per_task.values()))["replan"], "max_steps": max_steps, "seed": seed,
               "seed_offset": seed_offset, "one_program": bool(one_program),
               "shared_programs": group is not None, "kitchen": kitchen_fingerprint()}
+    compile_total = sum(e["compile_s"] for e in per_task.values())
+    if compile_only:
+        return {"policy": label, "config": config, "compiled": per_task,
+                "totals": {"compile_s": compile_total, "elapsed_s": time.perf_counter() - t_all}}
+    videos = [v for e in per_task.values() for v in e.get("videos", [])]
+    summary = report.summarize(per_task, envs.CATEGORIES)
+    wall = sum(e["wall_s"] for e in per_task.values())
+    steps = sum(e["world_steps"] for e in per_task.values())
+    totals = {"wall_s": wall, "compile_s": compile_total,
+              "world_steps": steps, "steps_per_s": steps / wall if wall > 0 else None,
+              "elapsed_s": time.perf_counter() - t_all}
     return {"policy": label, "config": config, "tasks": per_task, **summary, "totals": totals,
             "videos": videos}
+
+
+def _compiled_entry(setup_s: float, compile_s: float, policy_s: float, ro: Rollout) -> dict:
+    """A task's ``evaluate(compile_only=True)`` entry: its set-up and compile seconds (of them the policy call's)."""
+    return {"setup_s": setup_s, "compile_s": compile_s, "policy_compile_s": float(policy_s), "replan": ro.replan}
 
 
 def _step_cap(max_steps: int | None, env) -> int | None:
@@ -298,43 +322,6 @@ def _task_entry(task, succ, length, seeds, texts, slots, lat, compile_s, wall, s
     return entry
 
 
-def _write_videos(video_dir, task: str, out: dict, worlds, instr, control_dt: float) -> list[str]:
-    """MP4 of each world in ``worlds`` (its frames up to its episode end) as ``<task>_ep<j>.mp4``; their paths."""
-    from dem_jax.evaluation.video import write_episode_video
-    paths = []
-    for j, w in enumerate(worlds):
-        frames = out["frames"][: int(out["length"][w]) + 1, w]
-        path = Path(video_dir) / f"{task}_ep{j:03d}.mp4"
-        write_episode_video(path, frames, instr[w], fps=1.0 / control_dt)
-        paths.append(str(path))
-    return paths
-
-
-class _Progress:
-    """tqdm bar over episodes (stderr; a no-op unless ``enabled``) whose ``write`` puts ``log`` lines above it."""
-
-    def __init__(self, total: int, initial: int, log, enabled: bool):
-        from tqdm.auto import tqdm
-        self._bar = tqdm(total=total, initial=initial, unit="ep", desc="eval", dynamic_ncols=True,
-                         disable=not enabled)
-        self._log, self._enabled = log, enabled
-
-    def phase(self, task: str, what: str) -> None:
-        self._bar.set_description_str(f"{task}: {what}")
-
-    def update(self, n: int) -> None:
-        self._bar.update(n)
-
-    def write(self, msg: str) -> None:
-        if self._enabled and self._log is print:
-            self._bar.write(msg)
-        elif self._log is not None:
-            self._log(msg)
-
-    def close(self) -> None:
-        self._bar.close()
-
-
 def _log_entry(log, label: str, task: str, entry: dict) -> None:
     if log:
         log(f"[eval] {label} {task}: {entry['successes']}/{entry['episodes']} success "
@@ -344,7 +331,7 @@ def _log_entry(log, label: str, task: str, entry: dict) -> None:
 
 
 def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset, params,
-                 video_dir, k_video, time_policy, cache, render, label, log, bar) -> dict:
+                 video_dir, k_video, time_policy, cache, render, label, log, bar, compile_only=False) -> dict:
     """``evaluate(one_program=True)``: T tasks x n worlds in one mixed env; world w does task w mod T."""
     t_n, t_set = len(names), time.perf_counter()
     env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
@@ -373,6 +360,8 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
             setup_s = time.perf_counter() - t_set  # env, reset, instructions + their encoding
             bar.phase(f"{t_n} tasks", "compiling")
             compile_s = ro.compile(p, state0, lang, k_roll)
+            if compile_only:
+                return {names[0]: _compiled_entry(setup_s, compile_s, ro.policy_compile_s, ro)}
         bar.phase(f"{t_n} tasks", f"batch {b + 1}/{math.ceil(episodes / n)}")
         out = ro(p, state0, lang, k_roll)
         keep = min(n, episodes - b * n)
@@ -386,7 +375,8 @@ def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed
             r["texts"] += [instr[i] for i in idx]
             r["slots"] += [slot[i] for i in idx]
             if b == 0 and k_video:
-                r["videos"] = _write_videos(video_dir, task, out, idx[:k_video], instr, env.control_dt)
+                from dem_jax.evaluation.video import write_task_videos
+                r["videos"] = write_task_videos(video_dir, task, out, idx[:k_video], instr, env.control_dt)
         lat += out["policy_ms"].tolist()
         wall += out["wall_s"]
         steps += out["world_steps"]

@@ -71,3 +71,14 @@ def write_episode_video(path: str | Path, frames: np.ndarray, caption: str, fps:
     finally:
         enc.close()
     return path
+
+
+def write_task_videos(video_dir, task: str, out: dict, worlds, instr, control_dt: float) -> list[str]:
+    """MP4 of each world in ``worlds`` (its frames up to its episode end) as ``<task>_ep<j>.mp4``; their paths."""
+    paths = []
+    for j, w in enumerate(worlds):
+        frames = out["frames"][: int(out["length"][w]) + 1, w]
+        path = Path(video_dir) / f"{task}_ep{j:03d}.mp4"
+        write_episode_video(path, frames, instr[w], fps=1.0 / control_dt)
+        paths.append(str(path))
+    return paths
