@@ -33,8 +33,9 @@
 #   bg-infer 1   copy the repo to /root/repo, start QUICK=1 infer there in the background (QUICK= bg-infer: all of
 #                infer; with a short budget: 'QUICK= bash benchmarks/gpu_run.sh bg-infer; bash benchmarks/gpu_run.sh poll infer')
 #   bg-eval 2    install the wheels, wait for the infer job, start eval in the background, wait for it
-#   bg-e2e 2     install the wheels, start the end-to-end run (dem.py:mid: demos of one mixed env -> 10 min training
-#                -> eval; E2E_MIXED=0: the demos from 8 collector threads)
+#   bg-e2e 2     install the wheels, start the end-to-end run (dem.py:mid: demos of one mixed env -> 10 min training,
+#                the evaluation's programs compiled beside it -> eval; E2E_MIXED=0: the demos from 8 collector
+#                threads; E2E_PRECOMPILE=0: no compile beside the training)
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 # Budget: each refused start costs 90-180 s of the session's 30 min and a start ~1-6 min of held time; the
 # wheels + eval plan needs ~12 min after the start, so with less left run only the wheel-less step (infer).
