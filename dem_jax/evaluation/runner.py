@@ -141,7 +141,8 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
       compile_only: set up and compile the programs this evaluation runs (into JAX's persistent compilation
         cache, where one is set: a later evaluation with the same settings loads them) and roll nothing out.
         Returns ``{"policy", "config", "compiled": {task: {setup_s, compile_s, policy_compile_s}}, "totals":
-        {"compile_s", "elapsed_s"}}``; with shared programs or one program only the first task is set up.
+        {"compile_s", "elapsed_s"}}``; with shared programs or one program only the first task is set up;
+        ``done`` is ignored and ``on_task`` never called.
     Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
     stderr, mean_length, policy_ms_median/mean, setup_s (env, batch 0's reset + instructions, with their compiles;
     not in it when lowered ahead), compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
