@@ -83,6 +83,7 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
     env_texts = list(env.instruction(state))
     recs = [writers[tk].recorder() for tk in world_tasks]
     task_of = np.asarray(world_tasks)
+    mine = {tk: task_of == tk for tk in writers}   # each task's worlds
     active = np.ones(n, bool)
     unfinished = np.ones(n, bool)  # recorders neither committed nor discarded yet
     kept, longest = dict.fromkeys(writers, 0), dict.fromkeys(writers, 0)
@@ -115,24 +116,23 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
             done = np.asarray(nxt.done).astype(bool)
             reward = np.asarray(nxt.reward, np.float32)
             running = np.flatnonzero(active)
-            commits, ended = [], []  # this step's decisions, applied after its frames are recorded
+            ends = []  # this step's (world, kept?) in world order, applied after its frames are recorded
             for i in running:
                 tk = world_tasks[i]
                 if success[i] and kept[tk] < max_keep[tk]:
-                    commits.append(i)
+                    ends.append((i, True))
                     kept[tk] += 1
                     longest[tk] = max(longest[tk], t + 1)
                     active[i] = False
                 elif success[i] or done[i]:
-                    ended.append(i)
+                    ends.append((i, False))
                     active[i] = False
             dropped = []
-            for tk in writers:  # a task's quota met, or its last quarter running long past its longest kept episode
-                mine = task_of == tk
-                if kept[tk] >= max_keep[tk] or (patience and kept[tk] and (active & mine).sum() * 4 <= mine.sum()
+            for tk, m in mine.items():  # a task's quota met, or its last quarter running long past its longest kept
+                if kept[tk] >= max_keep[tk] or (patience and kept[tk] and (active & m).sum() * 4 <= m.sum()
                                                 and t + 1 > patience * longest[tk]):
-                    dropped += np.flatnonzero(active & mine).tolist()
-                    active &= ~mine
+                    dropped += np.flatnonzero(active & m).tolist()
+                    active &= ~m
             if active.any() and t + 1 < horizon:
                 inputs, nxt = dispatch(nxt, t + 1)
             t_rec = time.perf_counter()
@@ -145,9 +145,8 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
                     add(i)
             else:
                 list(encode_pool.map(add, running))
-            committing = set(commits)
-            for i in sorted(commits + ended):  # in world order, as the episode indices were given before
-                if i in committing:
+            for i, keep in ends:
+                if keep:
                     tk = world_tasks[i]
                     rng = np.random.default_rng([seed, batch, i])
                     phrase_id, text = paraphrases[tk].instruction(rng, "train", env_texts[i])
