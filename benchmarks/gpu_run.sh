@@ -53,7 +53,7 @@ run() {  # Warp's "Module ... (compiled)" lines stay: they show a kernel build (
     | tee -a "$OUT/log.txt"; return "${PIPESTATUS[0]}"; }
 step=$1; group=$2
 bg() {  # bg NAME STEP: run "gpu_run.sh STEP" from /root/repo in a new session, outputs in /root/work/NAME
-  mkdir -p /root/work/"$1"; say "background $1: gpu_run.sh $2"
+  mkdir -p /root/work/"$1"; rm -f /root/work/"$1".done; say "background $1: gpu_run.sh $2"  # no stale .done
   (cd /root/repo && OUT=/root/work/$1 setsid nohup bash -c "bash benchmarks/gpu_run.sh $2; echo exit \$? > /root/work/$1.done" \
     > /root/work/"$1".log 2>&1 < /dev/null &)
 }
