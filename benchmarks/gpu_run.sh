@@ -15,7 +15,8 @@
 #   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again;
 #             DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 128; DEMO_PRESET, libx264's, veryfast;
 #             DEMO_PLANES=1: --device-planes; DEMO_PROCS=N: --encode-procs N; DEMO_MIXED=1: --mixed, one env of
-#             DEMO_WORLDS worlds for all tasks, instead of 8 collector threads; DEMO_TIMEOUT s, 570; no new batch after
+#             DEMO_WORLDS worlds for all tasks, instead of 8 collector threads; DEMO_REFILL=1 (with DEMO_MIXED):
+#             --refill, a finished world starts its next episode at once; DEMO_TIMEOUT s, 570; no new batch after
 #             DEMO_MINUTES, 7, so that the summaries, which split sim_s / record_s, print)
 #   record    (after the wheels) benchmarks/collect_record.py: 8 tasks x 128 worlds of recording on the host's
 #             CPU alone: a pool of one thread per core (run J's best), the encoders in one process per core
@@ -161,7 +162,7 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     [ "$step" = install ] && exit 0
     run timeout "${DEMO_TIMEOUT:-570}" python -m envs.collect --tasks all --episodes "${DEMO_EPISODES:-100}" --resolution 256 \
       --num-worlds "${DEMO_WORLDS:-128}" $([ -n "$DEMO_MIXED" ] && echo --mixed || echo --workers 8) --preset "${DEMO_PRESET:-veryfast}" ${DEMO_PLANES:+--device-planes} \
-      ${DEMO_PROCS:+--encode-procs $DEMO_PROCS} --max-minutes "${DEMO_MINUTES:-7}" --out /root/data ;;
+      ${DEMO_PROCS:+--encode-procs $DEMO_PROCS} ${DEMO_REFILL:+--refill} --max-minutes "${DEMO_MINUTES:-7}" --out /root/data ;;
   record)  # the host's recording cost alone (no simulator; needs the wheels installed): run J's best (a shared pool
     # of one thread per core, 67.5-68.0 s), the encoders in one process per core, both again with libx264's
     # ultrafast preset, and the processes with the frames converted to YUV on the GPU (runs I and J: docs/data.md)

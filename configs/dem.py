@@ -49,6 +49,8 @@ def get_config(arg=None):
     c.data.collect.workers = 1       # tasks collected at once (threads; their compiles overlap)
     c.data.collect.mixed = False     # all tasks in ONE env and its programs (one compile; num_worlds x tasks
     #                                  worlds per batch; envs.collect --mixed; workers then unused)
+    c.data.collect.refill = False    # with mixed: a finished world starts its next episode at once (envs.collect
+    #                                  --refill: a batch runs until every quota is met, not its slowest world)
     c.data.collect.encode_procs = 0  # video encoders in this many processes (envs.collect --encode-procs; 0: in
     #                                  threads of the collector's process; the same files either way)
     c.data.collect.preset = "veryfast"  # libx264 speed preset of the demo videos (ultrafast: less host time per

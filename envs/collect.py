@@ -10,7 +10,9 @@ timestamps and task / episode / frame indices. A world's episode ends at the ste
 Each kept episode stores one sampled *training* paraphrase as its task description (tasks.jsonl,
 episodes.jsonl) and the task name in ``annotation.human.task_name``.
 
-``--mixed`` collects every task from ONE env (a mixed batch, one compile for all: envs/collect_mixed.py).
+``--mixed`` collects every task from ONE env (a mixed batch, one compile for all: envs/collect_mixed.py);
+``--refill`` then starts a finished world's next episode at once instead of letting it idle until the batch's
+slowest world ends (envs/refill.py).
 ``--workers N`` collects N tasks at once in threads (each task its own env, compiled programs and
 dataset; the same episodes as one at a time): the per-task XLA compiles, which dominate short runs
 on a GPU, then overlap each other and the other tasks' rollouts. The envs are built one at a time,
@@ -212,9 +214,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--mixed", action="store_true",
                    help="all tasks in ONE env and its compiled programs (one compile instead of one per task); "
                         "--num-worlds is then the batch of all tasks together (envs/collect_mixed.py)")
+    p.add_argument("--refill", action="store_true",
+                   help="with --mixed: a finished world starts its next episode at once, for the task then furthest "
+                        "from its quota, so a batch runs until every quota is met instead of waiting for its "
+                        "slowest world (envs/refill.py); --max-minutes then stops new episodes")
     args = p.parse_args(argv)
     if args.mixed and args.workers > 1:
         p.error("--mixed collects every task in one env: --workers must be 1")
+    if args.refill and not args.mixed:
+        p.error("--refill refills a mixed batch: add --mixed")
     import envs
     args.tasks = parsed_tasks(p, args.tasks, envs.TASKS)
     return args
@@ -279,7 +287,7 @@ def main(argv=None) -> int:
             list(names), env, jax.jit(envs.expert(env).act), args.out, args.episodes, args.resolution,
             seed=args.seed, crf=args.crf, pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
             patience=args.patience, stop=stop, encode_pool=encode_pool, device_planes=args.device_planes,
-            encoders=encoders)
+            encoders=encoders, refill=args.refill)
         for s in summaries:
             print(json.dumps(s), flush=True)
         return summaries, timing

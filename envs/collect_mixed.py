@@ -17,6 +17,7 @@ from pathlib import Path
 
 from dem_jax.data.writer import kitchen_features
 from envs.recording import record_batch
+from envs.refill import Refill
 
 MIXED_STREAM = 1 << 20   # jax.random.fold_in(PRNGKey(seed), MIXED_STREAM): the mixed batches' keys (task ids < it)
 
@@ -31,11 +32,14 @@ def world_tasks(unfinished: list[str], n: int) -> list[str]:
 def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, resolution: int, seed: int = 0,
                   crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast", max_batches: int | None = None,
                   progress: bool = True, patience: float = 2.0, stop: threading.Event | None = None,
-                  encode_pool=None, device_planes: bool = False, encoders=None) -> tuple[list[dict], dict]:
+                  encode_pool=None, device_planes: bool = False, encoders=None,
+                  refill: bool = False) -> tuple[list[dict], dict]:
     """Collect ``tasks`` (the env's tasks, in its order) into ``<out>/<task>`` until each holds ``episodes``.
 
     ``env`` is a mixed env over ``tasks`` whose ``reset(key, task_ids=...)`` takes each world's task index;
-    ``act`` its expert. The other arguments are :func:`envs.collect.collect_task`'s. Returns (one summary per
+    ``act`` its expert. ``refill``: a finished world starts its next episode in place (envs/refill.py; the env
+    needs ``step_refill``), so a batch runs until every quota is met; ``stop`` then also ends the batch in flight
+    (no new episode starts). The other arguments are :func:`envs.collect.collect_task`'s. Returns (one summary per
     task as collect_task gives, without ``sim_s`` / ``record_s``; the batches' shared ``{"sim_s", "record_s"}``).
     """
     import jax
@@ -68,20 +72,24 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
             assigned = world_tasks(list(need), n)
             reset_key, act_key = jax.random.split(jax.random.fold_in(base, next_batch))
             state = env.reset(reset_key, task_ids=jnp.asarray([index[t] for t in assigned], jnp.int32))
+            slots = Refill(index, stop) if refill else None
+            steps = Refill.limit(env.horizon, need, n) if refill else env.horizon
+            begun = {}
             kept = record_batch(env, act, state, act_key, assigned, {t: writers[t] for t in need}, need,
                                 next_batch, seed, on_commit=bar.update if bar else None,
-                                on_step=_step_hook(bar, next_batch, env.horizon), patience=patience,
-                                timing=timing, encode_pool=encode_pool, device_planes=device_planes)
+                                on_step=_step_hook(bar, next_batch, steps), patience=patience,
+                                timing=timing, encode_pool=encode_pool, device_planes=device_planes,
+                                refill=slots, begun_out=begun)
             for t in need:
-                worlds[t] += assigned.count(t)
+                worlds[t] += begun.get(t, 0)
             next_batch += 1
             batches += 1
             for t, w in writers.items():   # every task's counter moves on: no batch number is used twice
                 save_progress(paths[t], next_batch, worlds[t], w, kitchen)
             if bar:
                 done = sum(w.num_episodes >= episodes for w in writers.values())
-                bar.write(f"mixed batch {next_batch - 1}: kept {sum(kept.values())}/{n} over {len(need)} tasks; "
-                          f"{done}/{len(tasks)} tasks done", file=sys.stderr)
+                bar.write(f"mixed batch {next_batch - 1}: kept {sum(kept.values())}/{sum(begun.values())} over "
+                          f"{len(need)} tasks; {done}/{len(tasks)} tasks done", file=sys.stderr)
     finally:
         if bar:
             bar.close()

@@ -20,6 +20,7 @@ from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY
 from dem_jax.data.video import Planes, rgb_to_planes
 from dem_jax.data.writer import DatasetWriter
 from envs.paraphrases import load_paraphrases
+from envs.refill import REFILL_STREAM, Refill
 
 
 @functools.lru_cache(maxsize=None)
@@ -68,11 +69,15 @@ def rollout_batch(env, act, rng_key, writer: DatasetWriter, task: str, batch: in
 
 def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict, max_keep: dict, batch: int,
                  seed: int, on_commit=None, on_step=None, patience: float = 2.0, timing: dict | None = None,
-                 encode_pool=None, device_planes: bool = False) -> dict[str, int]:
+                 encode_pool=None, device_planes: bool = False, refill: Refill | None = None,
+                 begun_out: dict | None = None) -> dict[str, int]:
     """Step the reset ``state`` to the horizon, recording world i into ``writers[world_tasks[i]]``; commits up to
     ``max_keep[task]`` successes per task. ``patience`` applies per task (a task's stragglers are dropped once at
-    most a quarter of its worlds runs and the step exceeds patience x its longest kept episode); the other
-    arguments are :func:`rollout_batch`'s. Returns {task: episodes committed}."""
+    most a quarter of its episodes runs and the step exceeds patience x its longest kept episode); the other
+    arguments are :func:`rollout_batch`'s. ``refill`` (envs.refill): a finished world starts its next episode
+    in place, for the task then most short, until every quota is met (the env needs ``step_refill``).
+    ``begun_out``, if given, grows by each task's episodes begun (worlds rolled out). Returns {task: episodes
+    committed}."""
     import jax
 
     cams = [video_key(c) for c in DEFAULT_CAMERAS]
@@ -80,14 +85,20 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
     to_planes = _planes_fn(first.features[cams[0]]["info"]["video.pix_fmt"]) if device_planes else None
     paraphrases = load_paraphrases()
     n = len(world_tasks)
+    world_tasks = list(world_tasks)   # a refilled world may change task
     env_texts = list(env.instruction(state))
     recs = [writers[tk].recorder() for tk in world_tasks]
-    task_of = np.asarray(world_tasks)
-    mine = {tk: task_of == tk for tk in writers}   # each task's worlds
     active = np.ones(n, bool)
     unfinished = np.ones(n, bool)  # recorders neither committed nor discarded yet
     kept, longest = dict.fromkeys(writers, 0), dict.fromkeys(writers, 0)
     horizon = int(env.horizon)
+    # Per world: its episode in this batch (0: the first), the step its episode began; per task: episodes begun.
+    # With a refill, `pending` worlds were reset by the last dispatch and record from the next step on.
+    episode, begun, started = np.zeros(n, int), np.zeros(n, int), {tk: world_tasks.count(tk) for tk in writers}
+    pending, layout_seed = np.zeros(n, bool), np.zeros(n, np.int64)
+    limit = refill.limit(horizon, max_keep, n) if refill else horizon
+    plan = None   # the refill of the next dispatch: (mask, task ids, layout seeds), numpy [N]
+    seeds_rng = np.random.default_rng([seed, batch, REFILL_STREAM])
 
     def dispatch(s, t):  # step t's inputs' transfers to the host and the step itself, all asynchronous
         frames = (s.obs["images"],) if to_planes is None else to_planes(s.obs["images"])
@@ -96,7 +107,10 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
         for x in inputs:
             if hasattr(x, "copy_to_host_async"):  # a jax array (a test's env may hand numpy arrays)
                 x.copy_to_host_async()
-        return inputs, env.step(s, action)
+        if refill is None:
+            return inputs, env.step(s, action)
+        return inputs, env.step_refill(s, action, *(plan or (np.zeros(n, bool), np.zeros(n, np.int32),
+                                                                 np.zeros(n, np.int32))))
 
     def on_host(inputs):  # -> (frames of world i: a callable, state vectors, actions), waiting for the transfers
         *frames, vec, action = (np.asarray(x) for x in inputs)
@@ -110,30 +124,62 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
     t_sim = time.perf_counter()
     inputs, nxt = dispatch(state, 0)
     try:
-        for t in range(horizon):
+        for t in range(limit):
             frames, vec, action_np = on_host(inputs)
             success = np.asarray(nxt.metrics["success"]).astype(bool)
             done = np.asarray(nxt.done).astype(bool)
             reward = np.asarray(nxt.reward, np.float32)
             running = np.flatnonzero(active)
-            ends = []  # this step's (world, kept?) in world order, applied after its frames are recorded
+            ends = []  # this step's (world, kept?, task, episode, layout seed) in world order, applied after its
+            #            frames are recorded (a refill below may give the world its next episode first)
             for i in running:
                 tk = world_tasks[i]
                 if success[i] and kept[tk] < max_keep[tk]:
-                    ends.append((i, True))
+                    ends.append((i, True, tk, int(episode[i]), int(layout_seed[i])))
                     kept[tk] += 1
-                    longest[tk] = max(longest[tk], t + 1)
+                    longest[tk] = max(longest[tk], t + 1 - begun[i])
                     active[i] = False
                 elif success[i] or done[i]:
-                    ends.append((i, False))
+                    ends.append((i, False, tk, 0, 0))
                     active[i] = False
+            task_of = np.asarray(world_tasks)
+            busy = active | pending
+            short = {tk: max_keep[tk] - kept[tk] - int((busy & (task_of == tk)).sum()) for tk in writers}
             dropped = []
-            for tk, m in mine.items():  # a task's quota met, or its last quarter running long past its longest kept
-                if kept[tk] >= max_keep[tk] or (patience and kept[tk] and (active & m).sum() * 4 <= m.sum()
-                                                and t + 1 > patience * longest[tk]):
-                    dropped += np.flatnonzero(active & m).tolist()
-                    active &= ~m
-            if active.any() and t + 1 < horizon:
+            for tk in writers:  # a task's quota met, or its last quarter running long past its longest kept
+                m = task_of == tk
+                if kept[tk] >= max_keep[tk]:
+                    pending &= ~m   # reset for a task no longer short: idle until refilled
+                    late = active & m
+                elif (patience and kept[tk] and (active & m).sum() * 4 <= started[tk]
+                      and (refill is None or short[tk] <= 0 or refill.stopped())):
+                    late = active & m & (t + 1 - begun > patience * longest[tk])
+                else:
+                    continue
+                dropped += np.flatnonzero(late).tolist()
+                active &= ~late
+            plan = None
+            if refill is not None and t + 2 < limit:   # idle worlds start the episodes still short
+                busy = active | pending
+                short = {tk: max_keep[tk] - kept[tk] - int((busy & (task_of == tk)).sum()) for tk in writers}
+                new = refill.assign(np.flatnonzero(~(active | pending)), n, short, seeds_rng)
+                if new:
+                    plan = (np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, np.int32))
+                    for i, tk, layout in new:
+                        plan[0][i], plan[1][i], plan[2][i] = True, refill.task_index[tk], layout
+                        world_tasks[i], layout_seed[i] = tk, layout
+                        episode[i] += 1
+                        started[tk] += 1
+            arrived = np.flatnonzero(pending)   # reset in `nxt`: recorded from step t + 1 on
+            if len(arrived):
+                texts = env.instruction(nxt)
+                for i in arrived:
+                    env_texts[i], recs[i], begun[i] = texts[i], writers[world_tasks[i]].recorder(), t + 1
+                    unfinished[i] = True
+            pending[:] = False
+            if plan is not None:
+                pending |= plan[0]
+            if (active.any() or len(arrived) or plan is not None) and t + 1 < limit:
                 inputs, nxt = dispatch(nxt, t + 1)
             t_rec = time.perf_counter()
 
@@ -145,14 +191,15 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
                     add(i)
             else:
                 list(encode_pool.map(add, running))
-            for i, keep in ends:
+            for i, keep, tk, r, layout in ends:
                 if keep:
-                    tk = world_tasks[i]
-                    rng = np.random.default_rng([seed, batch, i])
+                    rng = np.random.default_rng([seed, batch, i] + ([r] if r else []))
                     phrase_id, text = paraphrases[tk].instruction(rng, "train", env_texts[i])
-                    writers[tk].commit(recs[i], text, {"task_name": tk, "batch": batch, "world": int(i),
-                                                       "seed": seed, "paraphrase_index": phrase_id,
-                                                       "env_instruction": env_texts[i]})
+                    meta = {"task_name": tk, "batch": batch, "world": int(i), "seed": seed,
+                            "paraphrase_index": phrase_id, "env_instruction": env_texts[i]}
+                    if r:   # a refilled world's later episode: its number in the world and its layout seed
+                        meta.update(refill=r, layout_seed=layout)
+                    writers[tk].commit(recs[i], text, meta)
                     if on_commit:
                         on_commit()
                 else:
@@ -161,6 +208,7 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
             for i in dropped:
                 recs[i].discard()
                 unfinished[i] = False
+            active[arrived] = True
             t_end = time.perf_counter()
             if timing is not None:
                 timing["sim_s"] = timing.get("sim_s", 0.0) + t_rec - t_sim
@@ -168,9 +216,12 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
             t_sim = t_end
             if on_step:
                 on_step(t, int(active.sum()))
-            if not active.any():
+            if not (active.any() or pending.any()):
                 break
     finally:
         for i in np.flatnonzero(unfinished):
             recs[i].discard()
+        if begun_out is not None:
+            for tk, k in started.items():
+                begun_out[tk] = begun_out.get(tk, 0) + k
     return kept

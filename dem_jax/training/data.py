@@ -122,6 +122,7 @@ def generate_demos(config, tasks: list[str]) -> None:
                        "--num-worlds", str(c.num_worlds * (len(tasks) if mixed else 1)), "--seed", str(c.seed),
                        "--workers", str(1 if mixed else c.get("workers", 1)),
                        "--preset", str(c.get("preset", "veryfast"))] + (["--mixed"] if mixed else [])
+                      + (["--refill"] if mixed and c.get("refill", False) else [])
                       + (["--encode-procs", str(c.encode_procs)] if c.get("encode_procs", 0) else []))
     if rc:
         raise RuntimeError(f"demonstration collection failed (envs.collect exit code {rc})")
