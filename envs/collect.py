@@ -116,19 +116,35 @@ def save_progress(state_path: Path, next_batch: int, worlds: int, writer: Datase
                                               "episodes": writer.num_episodes, "kitchen": kitchen}))
 
 
+GIVE_UP = 200   # --give-up's default: a task's episodes in a row without one kept (the experts solve >= 99 %)
+
+
+class GaveUp(RuntimeError):
+    """A task rolled out ``--give-up`` episodes in a row and kept none (its expert does not solve it here)."""
+
+
+def check_give_up(task: str, failed: int, give_up: int, worlds: int) -> None:
+    """Raise :class:`GaveUp` once ``task``'s last ``failed`` episodes (of ``worlds`` in all) kept none and
+    ``failed >= give_up`` (give_up 0: never); the episodes kept before are saved and a re-run resumes."""
+    if give_up and failed >= give_up:
+        raise GaveUp(f"{task}: none of its last {failed} episodes ({worlds} rolled out in all) succeeded, so its "
+                     f"expert does not solve it here; the episodes kept so far are saved (--give-up N sets the "
+                     f"limit, 0 never gives up)")
+
+
 def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution: int,
                  seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
                  max_batches: int | None = None, progress: bool = True,
                  patience: float = 2.0, stop: threading.Event | None = None,
                  position: int | None = None, encode_pool=None, device_planes: bool = False,
-                 encoders=None) -> dict:
+                 encoders=None, give_up: int = GIVE_UP) -> dict:
     """Collect ``task`` into ``<out>/<task>`` until it holds ``episodes`` episodes (resumable).
 
     ``stop`` (set by another thread) ends the task after the batch in flight; ``position`` is the
     progress bar's line when several tasks run at once; ``encode_pool`` records a step's worlds in parallel
     (:func:`rollout_batch`; the same files as without); ``device_planes`` converts the frames to YUV where the env's
     images are (:func:`rollout_batch`); ``encoders`` (a :class:`dem_jax.data.encoder_procs.EncoderProcesses`) runs
-    the videos' encoders in its processes (the same files).
+    the videos' encoders in its processes (the same files); ``give_up``: :func:`check_give_up`'s limit.
 
     Returns a summary {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min", "sim_s",
     "record_s"}: ``sim_s`` the seconds in the expert / env calls (compiles included) and their results' transfer,
@@ -145,7 +161,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
     start_eps, t0 = writer.num_episodes, time.time()
     bar = _progress(episodes, min(start_eps, episodes), task, position) if progress else None
     base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
-    batches, timing = 0, {"sim_s": 0.0, "record_s": 0.0}
+    batches, timing, failed = 0, {"sim_s": 0.0, "record_s": 0.0}, 0
     try:
         while (writer.num_episodes < episodes and (max_batches is None or batches < max_batches)
                and not (stop is not None and stop.is_set())):
@@ -162,6 +178,8 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
             if bar:
                 bar.write(f"{task}: batch {next_batch - 1}: kept {kept}/{n}; "
                           f"{writer.num_episodes} episodes from {worlds} worlds", file=sys.stderr)
+            failed = 0 if kept else failed + n
+            check_give_up(task, failed, give_up, worlds)
     finally:
         if bar:
             bar.close()
@@ -202,6 +220,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--patience", type=float_at_least(0.0), default=2.0,
                    help="drop the last quarter of a batch's worlds once they run longer than this "
                         "factor x the batch's longest kept episode (0: run all to the horizon)")
+    p.add_argument("--give-up", type=int_at_least(0), default=GIVE_UP,
+                   help="fail once a task's last N episodes (whole batches) kept none: its expert does not solve "
+                        "it here (the episodes kept before stay; 0: never)")
     p.add_argument("--workers", type=int_at_least(1), default=1,
                    help="tasks collected at once in threads (their compiles overlap; same episodes)")
     p.add_argument("--encode-threads", type=int_at_least(0), default=0,
@@ -276,7 +297,7 @@ def main(argv=None) -> int:
                                pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
                                patience=args.patience, stop=stop,
                                position=i if args.workers > 1 else None, encode_pool=encode_pool,
-                               device_planes=args.device_planes, encoders=encoders)
+                               device_planes=args.device_planes, encoders=encoders, give_up=args.give_up)
         print(json.dumps(summary), flush=True)
         return summary
 
@@ -287,7 +308,7 @@ def main(argv=None) -> int:
             list(names), env, jax.jit(envs.expert(env).act), args.out, args.episodes, args.resolution,
             seed=args.seed, crf=args.crf, pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
             patience=args.patience, stop=stop, encode_pool=encode_pool, device_planes=args.device_planes,
-            encoders=encoders, refill=args.refill)
+            encoders=encoders, refill=args.refill, give_up=args.give_up)
         for s in summaries:
             print(json.dumps(s), flush=True)
         return summaries, timing
@@ -306,6 +327,9 @@ def main(argv=None) -> int:
             finally:  # an error or Ctrl-C: the other tasks stop after their batch in flight (resumable)
                 stop.set()
                 pool.shutdown(wait=True, cancel_futures=True)
+    except GaveUp as e:
+        print(f"envs.collect: {e}", file=sys.stderr)
+        return 1
     finally:
         if timer is not None:
             timer.cancel()

@@ -33,19 +33,22 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
                   crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast", max_batches: int | None = None,
                   progress: bool = True, patience: float = 2.0, stop: threading.Event | None = None,
                   encode_pool=None, device_planes: bool = False, encoders=None,
-                  refill: bool = False) -> tuple[list[dict], dict]:
+                  refill: bool = False, give_up: int | None = None) -> tuple[list[dict], dict]:
     """Collect ``tasks`` (the env's tasks, in its order) into ``<out>/<task>`` until each holds ``episodes``.
 
     ``env`` is a mixed env over ``tasks`` whose ``reset(key, task_ids=...)`` takes each world's task index;
     ``act`` its expert. ``refill``: a finished world starts its next episode in place (envs/refill.py; the env
     needs ``step_refill``), so a batch runs until every quota is met; ``stop`` then also ends the batch in flight
-    (no new episode starts). The other arguments are :func:`envs.collect.collect_task`'s. Returns (one summary per
-    task as collect_task gives, without ``sim_s`` / ``record_s``; the batches' shared ``{"sim_s", "record_s"}``).
+    (no new episode starts); ``give_up`` applies per task (default ``envs.collect.GIVE_UP``). The other arguments
+    are :func:`envs.collect.collect_task`'s. Returns (one summary per task as collect_task gives, without ``sim_s``
+    / ``record_s``; the batches' shared ``{"sim_s", "record_s"}``).
     """
     import jax
     import jax.numpy as jnp
 
-    from envs.collect import _progress, _step_hook, auto_pix_fmt, open_dataset, save_progress
+    from envs.collect import GIVE_UP, _progress, _step_hook, auto_pix_fmt, check_give_up, open_dataset, save_progress
+
+    give_up = GIVE_UP if give_up is None else give_up
 
     if pix_fmt == "auto":
         pix_fmt = auto_pix_fmt(resolution)
@@ -63,6 +66,7 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
     base = jax.random.fold_in(jax.random.PRNGKey(seed), MIXED_STREAM)
     index = {t: i for i, t in enumerate(tasks)}
     timing, batches, t0 = {"sim_s": 0.0, "record_s": 0.0}, 0, time.time()
+    failed = dict.fromkeys(tasks, 0)   # each task's episodes in a row that kept none
     try:
         while (max_batches is None or batches < max_batches) and not (stop is not None and stop.is_set()):
             need = {t: episodes - w.num_episodes for t, w in writers.items() if w.num_episodes < episodes}
@@ -90,6 +94,9 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
                 done = sum(w.num_episodes >= episodes for w in writers.values())
                 bar.write(f"mixed batch {next_batch - 1}: kept {sum(kept.values())}/{sum(begun.values())} over "
                           f"{len(need)} tasks; {done}/{len(tasks)} tasks done", file=sys.stderr)
+            for t in need:
+                failed[t] = 0 if kept.get(t) else failed[t] + begun.get(t, 0)
+                check_give_up(t, failed[t], give_up, worlds[t])
     finally:
         if bar:
             bar.close()
