@@ -88,6 +88,8 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
     world_tasks = list(world_tasks)   # a refilled world may change task
     env_texts = list(env.instruction(state))
     recs = [writers[tk].recorder() for tk in world_tasks]
+    task_of = np.asarray(world_tasks)
+    mine = {tk: task_of == tk for tk in writers}   # each task's worlds (a refill moves a world between them)
     active = np.ones(n, bool)
     unfinished = np.ones(n, bool)  # recorders neither committed nor discarded yet
     kept, longest = dict.fromkeys(writers, 0), dict.fromkeys(writers, 0)
@@ -99,6 +101,10 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
     limit = refill.limit(horizon, max_keep, n) if refill else horizon
     plan = None   # the refill of the next dispatch: (mask, task ids, layout seeds), numpy [N]
     seeds_rng = np.random.default_rng([seed, batch, REFILL_STREAM])
+
+    def shortfall():  # {task: episodes still needed beyond those kept and those running or about to}
+        busy = active | pending
+        return {tk: max_keep[tk] - kept[tk] - int((busy & m).sum()) for tk, m in mine.items()}
 
     def dispatch(s, t):  # step t's inputs' transfers to the host and the step itself, all asynchronous
         frames = (s.obs["images"],) if to_planes is None else to_planes(s.obs["images"])
@@ -142,12 +148,9 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
                 elif success[i] or done[i]:
                     ends.append((i, False, tk, 0, 0))
                     active[i] = False
-            task_of = np.asarray(world_tasks)
-            busy = active | pending
-            short = {tk: max_keep[tk] - kept[tk] - int((busy & (task_of == tk)).sum()) for tk in writers}
+            short = shortfall() if refill is not None else None
             dropped = []
-            for tk in writers:  # a task's quota met, or its last quarter running long past its longest kept
-                m = task_of == tk
+            for tk, m in mine.items():  # a task's quota met, or its last quarter running long past its longest kept
                 if kept[tk] >= max_keep[tk]:
                     pending &= ~m   # reset for a task no longer short: idle until refilled
                     late = active & m
@@ -160,13 +163,12 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
                 active &= ~late
             plan = None
             if refill is not None and t + 2 < limit:   # idle worlds start the episodes still short
-                busy = active | pending
-                short = {tk: max_keep[tk] - kept[tk] - int((busy & (task_of == tk)).sum()) for tk in writers}
-                new = refill.assign(np.flatnonzero(~(active | pending)), n, short, seeds_rng)
+                new = refill.assign(np.flatnonzero(~(active | pending)), n, shortfall(), seeds_rng)
                 if new:
                     plan = (np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, np.int32))
                     for i, tk, layout in new:
                         plan[0][i], plan[1][i], plan[2][i] = True, refill.task_index[tk], layout
+                        mine[world_tasks[i]][i], mine[tk][i] = False, True
                         world_tasks[i], layout_seed[i] = tk, layout
                         episode[i] += 1
                         started[tk] += 1
