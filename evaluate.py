@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 import dem_jax  # noqa: F401  (XLA flags before jax starts)
-from dem_jax.argtypes import int_at_least
+from envs.argtypes import int_at_least
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -90,7 +90,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         except (ValueError, KeyError, FileNotFoundError) as e:  # ConfigError, ConfigKeyError among them
             sys.exit(f"evaluate.py: --random-init {a.random_init}: {e}")
     import envs
-    from dem_jax.argtypes import task_names
+    from envs.argtypes import task_names
     try:
         a.tasks = task_names(a.tasks, envs.TASKS)
     except ValueError as e:

@@ -12,15 +12,12 @@
 #   train 2   (all groups copied) batch 8/32/128 throughput (conv depthwise, packed) + a 2-step full-size
 #             train.py run -> /root/ck (the checkpoint the evaluation step loads)
 #   wheels N  copy a wheel group only
-#   demos 2   install the wheels, then demonstrations of every task at 256^2 (resumable: run it again;
-#             DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 128; DEMO_PRESET, libx264's, veryfast;
-#             DEMO_PLANES=1: --device-planes; DEMO_PROCS=N: --encode-procs N; DEMO_MIXED=1: --mixed, one env of
-#             DEMO_WORLDS worlds for all tasks, instead of 8 collector threads; DEMO_REFILL=1 (with DEMO_MIXED):
-#             --refill, a finished world starts its next episode at once; DEMO_TIMEOUT s, 570; no new batch after
-#             DEMO_MINUTES, 7, so that the summaries, which split sim_s / record_s, print)
+#   demos 2   install the wheels, then demonstrations of every task at 256^2 from one mixed env (resumable: run it
+#             again; DEMO_EPISODES per task, 100; DEMO_WORLDS per batch, 720; DEMO_PRESET, libx264's, veryfast;
+#             DEMO_TIMEOUT s, 570; no new batch after DEMO_MINUTES, 7, so that the summaries, which split sim_s /
+#             record_s, print)
 #   record    (after the wheels) benchmarks/collect_record.py: 8 tasks x 128 worlds of recording on the host's
-#             CPU alone: a pool of one thread per core (run J's best), the encoders in one process per core
-#             (--encode-procs), both with preset ultrafast, + the YUV conversion on the GPU (--device-planes)
+#             CPU alone: a pool of one thread per core (run J's best), with preset veryfast and ultrafast
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
 #             cameras: OpenDrawer alone (EVAL_ALONE=0: skipped), then all tasks with shared programs (run H: 9.1
 #             min; EVAL_PER_TASK=1: a program per task, EVAL_WORKERS compiles at once; EVAL_ONE_PROGRAM=1: the
@@ -119,15 +116,14 @@ PY
     # Sized for one session's 30 min (run J: 14 tasks x 50 demos of 64 worlds took 10.7 min on a fresh machine, so
     # 18 x 50 + 11.5 min of training + a cold evaluation compile would not fit): E2E_DEMOS demos per task from
     # E2E_WORLDS worlds (30 / 40), E2E_EPISODES evaluation episodes per task (50).
-    # The demos come from one mixed env of all tasks (one compile instead of 18: envs.collect --mixed; E2E_MIXED=0:
-    # 8 collector threads). A failure before the first checkpoint (runs I and J: the collection) gets one retry
-    # with the 8 threads; the datasets resume.
+    # The demos come from one mixed env of all tasks (one compile instead of 18: dem_jax.data.collect's default;
+    # E2E_MIXED=0: one env per task). A failure before the first checkpoint (runs I and J: the collection) gets one
+    # retry; the datasets resume.
     t="python train.py --config dem.py:mid --workdir /root/mid --config.data.dataset_dir=/root/data_mid --config.log.tensorboard=False --config.log.progress=False --config.checkpoint.async_save=False"
     # generate_if_missing: a dataset_dir given on the command line that does not exist is an error without it
     t="$t --config.data.generate_if_missing=True --config.data.collect.episodes_per_task=${E2E_DEMOS:-30}"
     t="$t --config.data.collect.num_worlds=${E2E_WORLDS:-40} $E2E_ARGS"  # E2E_ARGS: more train.py overrides
-    # E2E_PROCS=N: the video encoders in N processes; E2E_PRESET: libx264's preset (veryfast)
-    t="$t --config.data.collect.encode_procs=${E2E_PROCS:-0} --config.data.collect.preset=${E2E_PRESET:-veryfast}"
+    t="$t --config.data.collect.preset=${E2E_PRESET:-veryfast}"  # E2E_PRESET: libx264's preset (veryfast)
     m=$([ "${E2E_MIXED:-1}" = 1 ] && echo True || echo False)
     n=${E2E_EPISODES:-50}
     e="python evaluate.py --checkpoint /root/mid --tasks all --episodes $n --num-envs $n --resolution 128 --videos 1 --out /root/mid/eval"
@@ -164,18 +160,13 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
     python -c "import mujoco, warp, av, ml_collections, mujoco.mjx; print('wheels ok', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt"
     [ "${PIPESTATUS[0]}" = 0 ] || exit 1
     [ "$step" = install ] && exit 0
-    run timeout "${DEMO_TIMEOUT:-570}" python -m envs.collect --tasks all --episodes "${DEMO_EPISODES:-100}" --resolution 256 \
-      --num-worlds "${DEMO_WORLDS:-128}" $([ -n "$DEMO_MIXED" ] && echo --mixed || echo --workers 8) --preset "${DEMO_PRESET:-veryfast}" ${DEMO_PLANES:+--device-planes} \
-      ${DEMO_PROCS:+--encode-procs $DEMO_PROCS} ${DEMO_REFILL:+--refill} --max-minutes "${DEMO_MINUTES:-7}" --out /root/data ;;
+    run timeout "${DEMO_TIMEOUT:-570}" python -m dem_jax.data.collect --tasks all --episodes "${DEMO_EPISODES:-100}" \
+      --resolution 256 --num-worlds "${DEMO_WORLDS:-720}" --preset "${DEMO_PRESET:-veryfast}" \
+      --max-minutes "${DEMO_MINUTES:-7}" --out /root/data ;;
   record)  # the host's recording cost alone (no simulator; needs the wheels installed): run J's best (a shared pool
-    # of one thread per core, 67.5-68.0 s), the encoders in one process per core, both again with libx264's
-    # ultrafast preset, and the processes with the frames converted to YUV on the GPU (runs I and J: docs/data.md)
-    # (RECORD_ROWS=N: the first N rows only)
+    # of one thread per core, 67.5-68.0 s), with libx264's veryfast and ultrafast presets (docs/data.md)
     r="run timeout 150 python benchmarks/collect_record.py --worlds 128 --tasks 8" c=$(nproc)
-    i=0; for row in "--encode-threads $c" "--encode-procs $c" "--encode-procs $c --preset ultrafast" \
-        "--encode-threads $c --preset ultrafast" "--encode-procs $c --preset ultrafast --device-planes"; do
-      if ((i++ < ${RECORD_ROWS:-5})); then $r $row; fi
-    done ;;
+    $r --encode-threads $c; $r --encode-threads $c --preset ultrafast ;;
   eval)
     src="--random-init dem.py:synthetic --set model.language_checkpoint=random"
     [ -d /root/ck/checkpoints ] && src="--checkpoint /root/ck"

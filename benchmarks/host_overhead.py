@@ -14,7 +14,7 @@ import time
 import jax
 import numpy as np
 
-from dem_jax.argtypes import int_at_least
+from envs.argtypes import int_at_least
 from dem_jax.bench import INSTRUCTION, bench_policy
 
 

@@ -1,6 +1,6 @@
 """libx264 presets on recorded clips: encode and decode time per frame, bytes per frame, PSNR against the clip.
 
-Each clip (an mp4, e.g. one camera of an episode from `python -m envs.collect`) is decoded once, then re-encoded
+Each clip (an mp4, e.g. one camera of an episode from `python -m dem_jax.data.collect`) is decoded once, then re-encoded
 with every preset at `--crf`, alternating presets over `--repeats` rounds (the timings are of this machine, shared
 with whatever else runs):
 
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from dem_jax.argtypes import int_at_least
+from envs.argtypes import int_at_least
 from dem_jax.data import video
 
 

@@ -8,7 +8,7 @@ Run:
 Variants (``:arg``): ``tiny`` (small ConvNeXt + small head + embedded MiniLM, 64^2 images, 2 tasks, minutes on
 CPU), ``test`` (synthetic data, microscopic model; tests), ``synthetic`` (the full model on synthetic batches,
 for benchmarking without a dataset), ``mid`` (ConvNeXt-T + small head at 128^2 on all 18 tasks, generates 50 demos
-per task with 8 collectors, stops after 10 minutes: the end-to-end GPU run). Ablation rows live in
+per task from one mixed env, stops after 10 minutes: the end-to-end GPU run). Ablation rows live in
 ``configs/ablations/``.
 """
 from dem_jax.config import base_config
@@ -46,7 +46,6 @@ def _mid(c):
     c.data.generate_if_missing = True
     c.data.collect.episodes_per_task = 50
     c.data.collect.num_worlds = 64
-    c.data.collect.workers = 8
     c.model.vision = "dinov3_convnext_tiny"
     c.model.language = "minilm"
     c.model.head_size = "small"
@@ -87,7 +86,6 @@ def _tiny(c):
     c.data.generate_if_missing = True
     c.data.collect.episodes_per_task = 60
     c.data.collect.num_worlds = 40
-    c.data.collect.mixed = True        # both tasks from one env: one compile (CPU: 100.5 s vs 139.9 s)
     c.model.vision = "convnext_test"
     c.model.vision_dtype = "float32"   # bf16 is emulated (slow) on CPU
     c.model.language = "minilm"

@@ -1,8 +1,8 @@
 """dem-jax: the Decoupled Embodiment Model (DEM) in JAX/Flax.
 
-Importing this package applies the process-level XLA settings of :mod:`dem_jax.runtime`.
+Importing this package applies the process-level XLA settings of :mod:`envs.runtime` (shared with the simulator).
 """
-from dem_jax import runtime as _runtime
+from envs import runtime as _runtime
 
 _runtime.configure()
 

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax.argtypes import int_at_least, int_list
+from envs.argtypes import int_at_least, int_list
 
 from dem_jax.policy import Policy
 from dem_jax.vision.convnext import DEPTHWISE_IMPLS, DOWNSAMPLE_IMPLS

@@ -44,13 +44,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.collect.episodes_per_task = 50  # demonstrations per task when generating
     c.data.collect.num_worlds = 8    # parallel MJX worlds per task while collecting
     c.data.collect.seed = 0          # collection seed (scene layouts)
-    c.data.collect.workers = 1       # tasks collected at once (threads; their compiles overlap)
-    c.data.collect.mixed = False     # all tasks in ONE env and its programs (one compile; num_worlds x tasks
-    #                                  worlds per batch; envs.collect --mixed; workers then unused)
-    c.data.collect.refill = False    # with mixed: a finished world starts its next episode at once (envs.collect
-    #                                  --refill: a batch runs until every quota is met, not its slowest world)
-    c.data.collect.encode_procs = 0  # video encoders in this many processes (envs.collect --encode-procs; 0: in
-    #                                  threads of the collector's process; the same files either way)
+    c.data.collect.mixed = True      # all tasks in ONE env and its programs (one compile; num_worlds x tasks
+    #                                  worlds per batch); False: one env per task, one after another
     c.data.collect.preset = "veryfast"  # libx264 speed preset of the demo videos (ultrafast: less host time per
     #                                     frame, ~1.9x the bytes)
 

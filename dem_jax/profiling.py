@@ -27,7 +27,7 @@ import dem_jax  # noqa: F401  (XLA flags before jax)
 import jax
 import numpy as np
 
-from dem_jax.argtypes import int_at_least
+from envs.argtypes import int_at_least
 
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*op_name=\"([^\"]*)\"")
 _SUFFIX = re.compile(r"[.]\d+$")

@@ -15,7 +15,7 @@ import envs  # noqa: F401  (configures XLA before jax)
 import jax
 import jax.numpy as jnp
 
-from dem_jax.argtypes import int_at_least, parsed_tasks
+from envs.argtypes import int_at_least, parsed_tasks
 
 
 def bench(task: str, worlds: int, resolution: int, steps: int, render_every: int = 8, impl: str | None = None,

@@ -90,13 +90,10 @@ class KitchenEnv:
                                    njmax=WARP_CONTACT_FACTOR * int(d0._impl.efc_J.shape[0]))
             self._static_geoms = _static_geoms(self.mjm)
         self.renderer = Renderer(self.mjm, num_worlds, resolution, graph_mode) if render else None
-        # One traced reset for `reset` and `step_refill`: a jit called inside another reuses its cached trace
-        # (the MJX reset's Python trace alone takes ~13 s on a 2-core CPU).
         self.reset_worlds = jax.jit(self._reset_worlds)
         self.reset = jax.jit(self._reset)
         self.step = jax.jit(self._step)
         self.step_physics = jax.jit(lambda s, a: self._step(s, a, render=False))
-        self.step_refill = jax.jit(self._step_refill)
 
     # ---------------------------------------------------------------- helpers
     def _model(self, fields):
@@ -232,27 +229,6 @@ class KitchenEnv:
         obs = dict(images=images, state=jax.vmap(self._obs_state)(d))
         return State(data=d, obs=obs, reward=succ.astype(jp.float32), done=done,
                      metrics=dict(success=succ, success_ever=ever), info=info)
-
-    def _step_refill(self, state: State, action: jax.Array, mask: jax.Array, task_ids: jax.Array,
-                     seeds: jax.Array) -> State:
-        """``step``, except that every world where ``mask`` (bool [N]) holds starts a new episode instead: it is
-        reset as ``reset(..., task_ids, seeds)`` would reset it (task_ids / layout seeds int32 [N], read where
-        ``mask``); one render for all worlds. Refills a batch's finished worlds (``envs.collect --refill``)
-        in one program; the reset physics runs only on a call whose mask holds somewhere."""
-        if tuple(mask.shape) != (self.num_worlds,):
-            raise ValueError(f"mask must have shape ({self.num_worlds},), got {tuple(mask.shape)}")
-        s = self._step(state, action, render=False)
-
-        def refill(s):
-            d, info, succ = self.reset_worlds(seeds.astype(jp.int32), task_ids.astype(jp.int32))
-            pick = lambda new, old: jp.where(mask.reshape(mask.shape + (1,) * (old.ndim - 1)), new, old)
-            data, info = jax.tree.map(pick, d, s.data), jax.tree.map(pick, info, s.info)
-            success = jp.where(mask, succ, s.metrics["success"])
-            return State(data=data, obs=dict(s.obs, state=jax.vmap(self._obs_state)(data)),
-                         reward=success.astype(jp.float32), done=jp.where(mask, succ, s.done), info=info,
-                         metrics=dict(success=success, success_ever=jp.where(mask, succ, s.metrics["success_ever"])))
-        s = jax.lax.cond(mask.any(), refill, lambda s: s, s)
-        return s.replace(obs=dict(s.obs, images=self._images(s.info["fields"], s.data)))
 
     # ---------------------------------------------------------------- text
     def instruction(self, state: State) -> list[str]:

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
-from dem_jax.argtypes import int_at_least, parsed_tasks
+from envs.argtypes import int_at_least, parsed_tasks
 
 
 def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | None = None) -> dict:
@@ -22,7 +22,7 @@ def evaluate(task: str, seeds: int, max_steps: int, seed: int = 0, batch: int | 
 
     Batch b resets with ``PRNGKey(seed + 2b)`` and draws expert noise from ``PRNGKey(seed + 2b + 1)``,
     the key chain ``evaluate.py --policy expert --num-envs <batch>`` uses. On CPU, batches beyond 16 used to
-    stall XLA:CPU's thread pool; `dem_jax.runtime` sizes the pool against that (docs/kitchen.md).
+    stall XLA:CPU's thread pool; `envs.runtime` sizes the pool against that (docs/kitchen.md).
     """
     batch = min(batch or seeds, seeds)
     if seeds % batch:

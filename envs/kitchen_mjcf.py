@@ -238,7 +238,7 @@ class Kitchen:
     """The compiled kitchen: MuJoCo model plus palette slot of every kitchen geom (-1 = robot), and `fingerprint`:
     12 hex digits of the SHA-256 of its MJCF (mesh paths relative to robosuite's assets, so the same on every
     machine). Any change to the scene's geometry, colours, joints or physics options changes it; collected datasets
-    record it (envs/collect.py) so that data from an older kitchen is not mixed with or mistaken for current data."""
+    record it (dem_jax/data/collect.py) so that data from an older kitchen is not mixed with or mistaken for current data."""
     mj_model: mujoco.MjModel
     geom_palette: np.ndarray   # int32 [ngeom]
     fingerprint: str

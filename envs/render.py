@@ -29,9 +29,9 @@ _retired: collections.deque = collections.deque(maxlen=RETIRED_KEPT)
 
 #: Held around every MJX call that enters Warp's ``ScopedDevice``: ``put_model`` / ``make_data`` with
 #: ``impl="warp"`` (the CPU), ``create_render_context`` (the named device). The scope sets ONE process-wide
-#: default device, so threads that enter it at once (``envs.collect --workers``: one thread building a render
-#: context while another traces its first step) place one array of a build on the CPU and the next on the GPU
-#: ("Mesh points and indices must live on the same device", H200, 2026-12-22), and a scope that exits out of
+#: default device, so threads that enter it at once (one thread building a render context while another traces
+#: its first step; the collector's threads until 2026-12-24) place one array of a build on the CPU and the next on
+#: the GPU ("Mesh points and indices must live on the same device", H200, 2026-12-22), and a scope that exits out of
 #: order leaves the default on the wrong device for good. Re-entrant: an env build holds it around its Renderer's.
 WARP_DEVICE_LOCK = threading.RLock()
 
@@ -40,9 +40,8 @@ def warp_graph_mode(name: str | None):
     """Warp's CUDA-graph capture mode for ``name`` (None: MJX's default, Warp captures on a GPU).
 
     ``"none"`` launches Warp's kernels without capturing a graph. Use it where several threads run
-    programs on one GPU at once (``envs.collect --workers N``): a capture in one thread fails when
-    another launches work meanwhile ("Warp CUDA error 901 ... during capture", seen on an H100,
-    2026-12-21). Other names: ``"jax"`` (XLA captures), ``"warp"``, ``"warp_staged"``.
+    programs on one GPU at once (threads): a capture in one thread fails when another launches work meanwhile
+    ("Warp CUDA error 901 ... during capture", seen on an H100, 2026-12-21). Other names: ``"jax"`` (XLA captures), ``"warp"``, ``"warp_staged"``.
     """
     if name is None:
         return None
@@ -67,7 +66,7 @@ class Renderer:
         self.n = num_worlds
         self.res = resolution
         # The device is named: with devices=None Warp reads its process-wide default device, which another thread
-        # may hold elsewhere meanwhile (envs.collect --workers 8 on an H200, 2026-12-21: a context built for the
+        # may hold elsewhere meanwhile (the collector's 8 threads on an H200, 2026-12-21: a context built for the
         # CPU, "'NoneType' object has no attribute 'wp_compile_cpp'").
         dev = jax.devices()[0]
         devices = [f"cuda:{dev.local_hardware_id or 0}"] if dev.platform == "gpu" else None

@@ -14,7 +14,7 @@ import imageio.v3 as iio
 import jax
 import numpy as np
 
-from dem_jax.argtypes import int_at_least, parsed_tasks
+from envs.argtypes import int_at_least, parsed_tasks
 
 
 def write_frames(out: str, frames: np.ndarray, fps: int = 20) -> None:

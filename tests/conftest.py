@@ -9,7 +9,7 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
-from dem_jax import runtime  # noqa: E402
+from envs import runtime  # noqa: E402
 
 runtime.configure()
 

@@ -6,7 +6,7 @@ import importlib
 
 import pytest
 
-from dem_jax.argtypes import float_at_least, int_at_least, int_list, task_names
+from envs.argtypes import float_at_least, int_at_least, int_list, task_names
 
 BAD = [  # (module, argv, text the usage error must contain)
     ("envs.bench", ["--worlds", "0"], "argument --worlds: must be >= 1, got 0"),
@@ -19,12 +19,12 @@ BAD = [  # (module, argv, text the usage error must contain)
     ("envs.expert_eval", ["--batch", "0"], "argument --batch: must be >= 1, got 0"),
     ("envs.expert_eval", ["--seeds", "20", "--batch", "16"], "--seeds 20 must be a multiple of --batch 16"),
     ("envs.expert_eval", ["--tasks", "OpenDrawer,Nope"], "unknown or unimplemented tasks ['Nope']"),
-    ("envs.collect", ["--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
-    ("envs.collect", ["--num-worlds", "x"], "argument --num-worlds: must be an integer, got 'x'"),
-    ("envs.collect", ["--crf", "52"], "argument --crf: must be in [0, 51], got 52"),
-    ("envs.collect", ["--patience", "-1"], "argument --patience: must be a finite number >= 0.0, got -1"),
-    ("envs.collect", ["--workers", "0"], "argument --workers: must be >= 1, got 0"),
-    ("envs.collect", ["--tasks", "Nope", "--out", "unused"], "unknown or unimplemented tasks ['Nope']"),
+    ("dem_jax.data.collect", ["--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
+    ("dem_jax.data.collect", ["--num-worlds", "x"], "argument --num-worlds: must be an integer, got 'x'"),
+    ("dem_jax.data.collect", ["--crf", "52"], "argument --crf: must be in [0, 51], got 52"),
+    ("dem_jax.data.collect", ["--patience", "-1"], "argument --patience: must be a finite number >= 0.0, got -1"),
+    ("dem_jax.data.collect", ["--encode-threads", "-1"], "argument --encode-threads: must be >= 0, got -1"),
+    ("dem_jax.data.collect", ["--tasks", "Nope", "--out", "unused"], "unknown or unimplemented tasks ['Nope']"),
     ("dem_jax.bench", ["latency", "--batch", "8,0"], "argument --batch: must be >= 1, got 0"),
     ("dem_jax.bench", ["latency", "--batch", ","], "argument --batch: must be a comma-separated list"),
     ("dem_jax.bench", ["latency", "--iters", "0"], "argument --iters: must be >= 1, got 0"),

@@ -1,4 +1,4 @@
-"""dem_jax.runtime sizes XLA:CPU's thread pool so that batched LAPACK kernels running at once cannot hang.
+"""envs.runtime sizes XLA:CPU's thread pool so that batched LAPACK kernels running at once cannot hang.
 
 jaxlib 0.10's LAPACK kernels (batched Cholesky, as in MJX's solver; LU) split their batch over the pool and wait
 for it from inside one of its threads. With a pool of one thread per core (2 here), four such kernels in one
@@ -9,10 +9,10 @@ import os
 import subprocess
 import sys
 
-from dem_jax import runtime
+from envs import runtime
 
 SCRIPT = """
-import dem_jax.runtime as runtime
+import envs.runtime as runtime
 runtime.configure()
 import os, jax, jax.numpy as jnp
 
@@ -34,7 +34,7 @@ def _env(**extra):
 
 
 def _pool_size(env) -> str:
-    code = "import os, dem_jax.runtime as r; r.configure(); print(os.environ['PJRT_NPROC'])"
+    code = "import os, envs.runtime as r; r.configure(); print(os.environ['PJRT_NPROC'])"
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                           check=True).stdout.strip()
 

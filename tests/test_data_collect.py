@@ -1,6 +1,5 @@
-"""envs.collect against a tiny fake env honouring the `envs` contract (docs/interfaces.md)."""
+"""dem_jax.data.collect (the per-task form) against a tiny fake env honouring the `envs` contract (docs/interfaces.md)."""
 import json
-import time
 from dataclasses import dataclass, field
 
 import jax
@@ -8,10 +7,9 @@ import numpy as np
 import pytest
 
 import envs
-from envs import collect
 from envs.paraphrases import load_paraphrases
 
-from dem_jax.data import LeRobotDataset
+from dem_jax.data import LeRobotDataset, collect, collect_loop
 from dem_jax.data.loader import DataLoader
 
 
@@ -66,13 +64,18 @@ def fake_act(state, key):
     return np.tile(state.obs["state"][:, :12], 1) * 0.5
 
 
+def collect_one(task, env, act, out, episodes, resolution, **kw):
+    """The per-task form of one env: its task's summary."""
+    return collect_loop.collect_env([task], env, act, out, episodes, resolution, mixed=False, **kw)[0]
+
+
 def _episodes(root):
     return [json.loads(line) for line in (root / "meta/episodes.jsonl").read_text().splitlines()]
 
 
 def test_collect_keeps_successes_and_resumes_without_duplicates(tmp_path):
     env = FakeEnv()
-    s1 = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=5, resolution=16,
+    s1 = collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=5, resolution=16,
                               seed=0, progress=False)
     root = tmp_path / "OpenDrawer"
     assert s1["episodes"] == 5 and s1["new_episodes"] == 5 and s1["worlds"] >= 5
@@ -90,7 +93,7 @@ def test_collect_keeps_successes_and_resumes_without_duplicates(tmp_path):
         assert low["observation.state"][:, 15].tolist() == list(range(row["length"]))
     assert (root / "meta/stats.json").is_file()
 
-    s2 = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=9, resolution=16,
+    s2 = collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=9, resolution=16,
                               seed=0, progress=False)
     assert s2["episodes"] == 9 and s2["new_episodes"] == 4
     rows = _episodes(root)
@@ -108,11 +111,11 @@ def test_collect_keeps_successes_and_resumes_without_duplicates(tmp_path):
 
 def test_crash_mid_batch_then_resume(tmp_path):
     with pytest.raises(KeyboardInterrupt):
-        collect.collect_task("OpenDrawer", FakeEnv(crash_at_call=17), fake_act, tmp_path,
+        collect_one("OpenDrawer", FakeEnv(crash_at_call=17), fake_act, tmp_path,
                              episodes=6, resolution=16, progress=False)
     root = tmp_path / "OpenDrawer"
     done_before = len(_episodes(root))
-    s = collect.collect_task("OpenDrawer", FakeEnv(), fake_act, tmp_path, episodes=6,
+    s = collect_one("OpenDrawer", FakeEnv(), fake_act, tmp_path, episodes=6,
                              resolution=16, progress=False)
     assert s["episodes"] == 6 and s["new_episodes"] == 6 - done_before
     ds = LeRobotDataset(root)
@@ -123,15 +126,15 @@ def test_crash_mid_batch_then_resume(tmp_path):
 
 def test_patience_drops_stragglers(tmp_path):
     env = FakeEnv(goals=[3, 4, 3, 50])
-    s = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=10, resolution=16,
+    s = collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=10, resolution=16,
                              progress=False, patience=1.5, max_batches=1)
     assert s["episodes"] == 3 and env.calls == 7  # stops once step 7 > 1.5 x longest kept (4)
     env = FakeEnv(goals=[3, 4, 3, 50])
-    collect.collect_task("OpenDrawer", env, fake_act, tmp_path / "b", episodes=10, resolution=16,
+    collect_one("OpenDrawer", env, fake_act, tmp_path / "b", episodes=10, resolution=16,
                          progress=False, patience=0, max_batches=1)
     assert env.calls == FakeEnv.horizon
     env = FakeEnv(goals=[3, 4, 3, 50])  # the batch also ends once enough episodes are kept
-    collect.collect_task("OpenDrawer", env, fake_act, tmp_path / "c", episodes=2, resolution=16,
+    collect_one("OpenDrawer", env, fake_act, tmp_path / "c", episodes=2, resolution=16,
                          progress=False, patience=0)
     assert env.calls == 3
 
@@ -148,7 +151,7 @@ def test_the_next_step_is_dispatched_before_a_steps_frames_are_recorded(tmp_path
             at_step.append(added[0])  # frames recorded when step len(at_step) is dispatched
             return super().step(state, action)
     env = Env(goals=[3, 4, 3, 50])
-    s = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=10, resolution=16, progress=False,
+    s = collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=10, resolution=16, progress=False,
                              patience=0, max_batches=1)
     # one step after another would give [0, 4, 8, 12, 14, ...]: worlds 0 and 2 end after step 2, world 1 after 3
     assert at_step[:5] == [0, 0, 4, 8, 12] and len(at_step) == FakeEnv.horizon and s["episodes"] == 3
@@ -165,7 +168,7 @@ def test_cli_runs_all_tasks_of_the_registry(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(envs, "expert", lambda task: Expert(), raising=False)
     monkeypatch.setattr(jax, "jit", lambda f: f)
     assert collect.main(["--tasks", "all", "--episodes", "3", "--out", str(tmp_path),
-                         "--resolution", "16", "--num-worlds", "4"]) == 0
+                         "--resolution", "16", "--num-worlds", "4", "--per-task"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert [x["task"] for x in lines[:2]] == ["OpenDrawer", "CloseFridge"]
     assert lines[-1]["new_episodes"] == 6
@@ -175,17 +178,11 @@ def test_cli_runs_all_tasks_of_the_registry(tmp_path, monkeypatch, capsys):
         collect.main(["--tasks", "NoSuchTask", "--out", str(tmp_path)])
 
 
-def _fake_registry(monkeypatch, fail=None, builds=None):
+def _fake_registry(monkeypatch):
     monkeypatch.setattr(envs, "TASKS", {"OpenDrawer": object, "CloseFridge": object, "OpenCabinet": object},
                         raising=False)
 
     def make(task, **kw):
-        if builds is not None:   # (task, graph_mode, start, end) of each build
-            t0 = time.monotonic()
-            time.sleep(0.05)
-            builds.append((task, kw.get("graph_mode"), t0, time.monotonic()))
-        if task == fail:
-            raise RuntimeError(f"{task} failed to build")
         return FakeEnv(kw["num_worlds"], kw["resolution"])
     monkeypatch.setattr(envs, "make", make, raising=False)
 
@@ -199,41 +196,6 @@ def _dataset_rows(root):
     return [(e["length"], e["tasks"], e["batch"], e["world"]) for e in _episodes(root)]
 
 
-def test_workers_collect_the_same_episodes_as_one_at_a_time(tmp_path, monkeypatch, capsys):
-    """3 tasks at once, their encoders in 2 processes: the same episodes and videos as one task at a time."""
-    _fake_registry(monkeypatch)
-    args = ["--tasks", "all", "--episodes", "5", "--resolution", "16", "--num-worlds", "4"]
-    assert collect.main(args + ["--out", str(tmp_path / "one")]) == 0
-    capsys.readouterr()
-    assert collect.main(args + ["--out", str(tmp_path / "three"), "--workers", "3", "--encode-procs", "2"]) == 0
-    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
-    assert sorted(x["task"] for x in lines[:3]) == ["CloseFridge", "OpenCabinet", "OpenDrawer"]
-    assert lines[-1]["new_episodes"] == 15 and lines[-1]["workers"] == 3
-    assert lines[-1]["encode_procs"] == 2 and lines[-1]["encode_threads"] == 1
-    videos = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*.mp4"))
-    assert len(videos) == 30 and all((tmp_path / "one" / v).read_bytes() == (tmp_path / "three" / v).read_bytes()
-                                     for v in videos)
-    assert lines[-1]["record_s"] == pytest.approx(sum(x["record_s"] for x in lines[:3]), abs=0.2)
-    for task in ("OpenDrawer", "CloseFridge", "OpenCabinet"):
-        assert _dataset_rows(tmp_path / "one" / task) == _dataset_rows(tmp_path / "three" / task)
-        one = LeRobotDataset(tmp_path / "one" / task)
-        three = LeRobotDataset(tmp_path / "three" / task)
-        for i in range(one.num_episodes):
-            a, b = one.read_lowdim(i, (collect.ACTION_KEY,)), three.read_lowdim(i, (collect.ACTION_KEY,))
-            for key in (collect.STATE_KEY, collect.ACTION_KEY):
-                np.testing.assert_array_equal(a[key], b[key])
-
-
-def test_workers_surface_a_failing_task_and_reject_bad_counts(tmp_path, monkeypatch):
-    _fake_registry(monkeypatch, fail="CloseFridge")
-    with pytest.raises(RuntimeError, match="CloseFridge failed to build"):
-        collect.main(["--tasks", "all", "--episodes", "3", "--out", str(tmp_path), "--resolution", "16",
-                      "--num-worlds", "4", "--workers", "2"])
-    assert (tmp_path / "OpenDrawer" / "meta" / "collect.json").is_file()  # the other tasks' batches kept
-    with pytest.raises(SystemExit):
-        collect.main(["--workers", "0", "--out", str(tmp_path)])
-
-
 def test_resume_refuses_another_kitchen_model(tmp_path, capsys):
     """meta/collect.json records the kitchen's fingerprint; a re-run on another kitchen may not append episodes
     (it may leave a finished dataset alone, with a note), and the trainer warns about such a dataset."""
@@ -245,22 +207,22 @@ def test_resume_refuses_another_kitchen_model(tmp_path, capsys):
 
     env = FakeEnv()
     env.kit = SimpleNamespace(fingerprint="aaaaaaaaaaaa")
-    collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=3, resolution=16, progress=False)
+    collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=3, resolution=16, progress=False)
     root = tmp_path / "OpenDrawer"
-    assert collect.dataset_kitchen(root) == "aaaaaaaaaaaa"
+    assert collect_loop.dataset_kitchen(root) == "aaaaaaaaaaaa"
     env.kit = SimpleNamespace(fingerprint="bbbbbbbbbbbb")
     with pytest.raises(DatasetError, match="recorded on kitchen model aaaaaaaaaaaa, the current kitchen is bbbb"):
-        collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=6, resolution=16, progress=False)
+        collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=6, resolution=16, progress=False)
     assert len(_episodes(root)) == 3
-    s = collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=3, resolution=16, progress=False)
+    s = collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=3, resolution=16, progress=False)
     assert s["new_episodes"] == 0 and "it is complete, so nothing is added" in capsys.readouterr().err
     # a dataset collected before fingerprints were recorded
     state = root / "meta/collect.json"
     state.write_text(json.dumps({k: v for k, v in json.loads(state.read_text()).items() if k != "kitchen"}))
-    assert collect.dataset_kitchen(root) == ""
+    assert collect_loop.dataset_kitchen(root) == ""
     with pytest.raises(DatasetError, match=r"kitchen model \(older, not recorded\)"):
-        collect.collect_task("OpenDrawer", env, fake_act, tmp_path, episodes=6, resolution=16, progress=False)
-    assert collect.dataset_kitchen(tmp_path) is None  # not a collected dataset
+        collect_one("OpenDrawer", env, fake_act, tmp_path, episodes=6, resolution=16, progress=False)
+    assert collect_loop.dataset_kitchen(tmp_path) is None  # not a collected dataset
 
     current = kitchen_mjcf.build().fingerprint
     prov = kitchen_provenance([root, tmp_path])
@@ -295,7 +257,7 @@ def test_training_on_collected_data_records_its_kitchen(tmp_path):
 
     env = FakeEnv()
     env.kit = SimpleNamespace(fingerprint=kitchen_mjcf.build().fingerprint)
-    collect.collect_task("OpenDrawer", env, fake_act, tmp_path / "data", episodes=3, resolution=16, progress=False)
+    collect_one("OpenDrawer", env, fake_act, tmp_path / "data", episodes=3, resolution=16, progress=False)
     config = load_config("dem.py:test", ["data.source=lerobot", f"data.dataset_dir={tmp_path / 'data'}"])
     config.data.tasks = ("OpenDrawer",)
     source = make_data(config, 2, tmp_path / "run")[0]
@@ -307,49 +269,25 @@ def test_training_on_collected_data_records_its_kitchen(tmp_path):
         source.close()
 
 
-@pytest.mark.parametrize("backend,workers,mode", [("gpu", 3, "none"), ("gpu", 1, None), ("cpu", 3, None)])
-def test_workers_on_a_gpu_build_uncaptured_envs_one_at_a_time(tmp_path, monkeypatch, capsys, backend, workers,
-                                                               mode):
-    """Threads on a GPU: Warp must not capture CUDA graphs (a capture failed while another thread launched
-    work, H100) and envs are built one at a time (a build enters Warp's process-wide ScopedDevice)."""
-    builds = []
-    _fake_registry(monkeypatch, builds=builds)
-    monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    assert collect.main(["--tasks", "all", "--episodes", "2", "--resolution", "16", "--num-worlds", "4",
-                         "--out", str(tmp_path), "--workers", str(workers)]) == 0
-    assert sorted(b[0] for b in builds) == ["CloseFridge", "OpenCabinet", "OpenDrawer"]
-    assert {b[1] for b in builds} == {mode}
-    spans = sorted(b[2:] for b in builds)
-    assert all(end <= start for (_, end), (start, _) in zip(spans, spans[1:]))  # no two builds overlap
-
-
-def test_an_encode_pool_and_encoder_processes_write_the_same_files(tmp_path):
-    """Recording a step's worlds in parallel (``encode_pool``), or with the encoders in processes (``encoders``),
-    gives the same episodes, videos and tables as one world after another: each world has its own encoders, and
-    commits stay in world order."""
+def test_an_encode_pool_writes_the_same_files(tmp_path):
+    """Recording a step's worlds in parallel (``encode_pool``) gives the same episodes, videos and tables as one
+    world after another: each world has its own encoders, and commits stay in world order."""
     from concurrent.futures import ThreadPoolExecutor
-
-    from dem_jax.data.encoder_procs import EncoderProcesses
 
     def files(root):
         return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
                 if p.is_file() and p.suffix in (".mp4", ".parquet", ".jsonl")}
 
-    collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "serial", episodes=8,
+    collect_one("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "serial", episodes=8,
                          resolution=16, progress=False)
     with ThreadPoolExecutor(3) as pool:
-        s = collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "pool", episodes=8,
-                                 resolution=16, progress=False, encode_pool=pool)
-    assert s["episodes"] == 8
-    with EncoderProcesses(2, 16 * 16 * 3, slots=4) as procs:
-        s = collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "procs", episodes=8,
-                                 resolution=16, progress=False, encoders=procs)
+        s = collect_one("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "pool", episodes=8,
+                        resolution=16, progress=False, encode_pool=pool)
     assert s["episodes"] == 8
     serial = files(tmp_path / "serial" / "OpenDrawer")
     assert sum(k.endswith(".mp4") for k in serial) == 16
-    for form in ("pool", "procs"):
-        other = files(tmp_path / form / "OpenDrawer")
-        assert serial.keys() == other.keys() and [k for k in serial if serial[k] != other[k]] == [], form
+    other = files(tmp_path / "pool" / "OpenDrawer")
+    assert serial.keys() == other.keys() and [k for k in serial if serial[k] != other[k]] == []
 
 
 def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatch, capsys):
@@ -359,7 +297,7 @@ def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatc
     _fake_registry(monkeypatch)
     for preset in ("ultrafast", "veryfast"):
         assert collect.main(["--tasks", "OpenDrawer", "--episodes", "2", "--out", str(tmp_path / preset),
-                             "--resolution", "16", "--num-worlds", "4", "--preset", preset]) == 0
+                             "--resolution", "16", "--num-worlds", "4", "--preset", preset, "--per-task"]) == 0
         videos = sorted((tmp_path / preset / "OpenDrawer").rglob("*.mp4"))
         assert len(videos) == 4
         want = b"cabac=0" if preset == "ultrafast" else b"cabac=1"
@@ -369,22 +307,3 @@ def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatc
     assert "invalid choice: 'warp9'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="preset must be one of libx264's"):
         VideoEncoder(tmp_path / "x.mp4", 16, 16, preset="warp9")
-
-
-def test_device_planes_record_the_same_episodes(tmp_path, monkeypatch, capsys):
-    """``--device-planes`` (frames converted to YUV planes by jax before they reach the host) keeps the episodes,
-    tables and image statistics of the RGB path, and its videos decode close to it (a swapped plane: tens off)."""
-    from dem_jax.data.video import decode_video
-    _fake_registry(monkeypatch)
-    for form, extra in (("rgb", []), ("planes", ["--device-planes"])):
-        assert collect.main(["--tasks", "OpenDrawer", "--episodes", "3", "--out", str(tmp_path / form),
-                             "--resolution", "16", "--num-worlds", "4", *extra]) == 0
-    rgb, planes = tmp_path / "rgb" / "OpenDrawer", tmp_path / "planes" / "OpenDrawer"
-    assert _dataset_rows(rgb) == _dataset_rows(planes)
-    for name in ("episodes_stats.jsonl", "episodes.jsonl"):
-        assert (rgb / "meta" / name).read_text() == (planes / "meta" / name).read_text()
-    videos = sorted(p.relative_to(rgb) for p in rgb.rglob("*.mp4"))
-    assert len(videos) == 6 and videos == sorted(p.relative_to(planes) for p in planes.rglob("*.mp4"))
-    for v in videos:
-        a, b = decode_video(rgb / v).astype(int), decode_video(planes / v).astype(int)
-        assert a.shape == b.shape and np.abs(a - b).mean() < 2.0  # crf 10 on 16 px frames: ~1.2

@@ -1,11 +1,13 @@
-"""envs.collect --max-minutes: a run that ends on time finishes its batches in flight and prints its summaries."""
+"""dem_jax.data.collect --max-minutes: a run that ends on time finishes its batches in flight and prints its summaries."""
 import json
 
 import pytest
 from test_data_collect import FakeEnv, _episodes, _fake_registry
 from test_data_collect_mixed import TASKS, FakeMixedEnv, _patch_registry, _rows
 
-from envs import collect
+import envs
+
+from dem_jax.data import collect
 
 
 class FakeTimer:
@@ -39,10 +41,12 @@ def test_max_minutes_ends_after_the_batch_in_flight(tmp_path, monkeypatch, capsy
     """--max-minutes: once it passes, the batch in flight finishes, no task starts another batch (nor a first
     one: its env is not built), the summaries print, and a re-run resumes."""
     builds = []
-    _fake_registry(monkeypatch, builds=builds)
+    _fake_registry(monkeypatch)
+    make = envs.make
+    monkeypatch.setattr(envs, "make", lambda task, **kw: builds.append((task,)) or make(task, **kw), raising=False)
     monkeypatch.setattr(collect.threading, "Timer", FakeTimer)
     FakeTimer.fire_at_step(monkeypatch, FakeEnv, 3)
-    args = ["--tasks", "all", "--episodes", "50", "--resolution", "16", "--num-worlds", "4", "--out", str(tmp_path)]
+    args = ["--tasks", "all", "--episodes", "50", "--resolution", "16", "--num-worlds", "4", "--out", str(tmp_path), "--per-task"]
     assert collect.main(args + ["--max-minutes", "0.5"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert FakeTimer.started[-1].seconds == 30 and FakeTimer.started[-1].daemon
@@ -58,13 +62,13 @@ def test_max_minutes_ends_after_the_batch_in_flight(tmp_path, monkeypatch, capsy
 
 
 def test_max_minutes_ends_a_mixed_collection_after_its_batch_in_flight(tmp_path, monkeypatch, capsys):
-    """--mixed --max-minutes: the one env's batch in flight finishes (its episodes kept), no second batch starts."""
+    """The mixed form with --max-minutes: the one env's batch in flight finishes (its episodes kept), no second batch starts."""
     made = []
     _patch_registry(monkeypatch, made)
     monkeypatch.setattr(collect.threading, "Timer", FakeTimer)
     FakeTimer.fire_at_step(monkeypatch, FakeMixedEnv, 3)
     assert collect.main(["--tasks", "all", "--out", str(tmp_path), "--resolution", "16", "--num-worlds", "6",
-                         "--mixed", "--episodes", "50", "--max-minutes", "2"]) == 0
+                         "--episodes", "50", "--max-minutes", "2"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert len(made[0].resets) == 1 and lines[-1]["stopped_by_time"] is True and len(lines) == 4
     assert sum(x["new_episodes"] for x in lines[:3]) == lines[-1]["new_episodes"] == 6   # goals <= horizon

@@ -1,4 +1,5 @@
-"""envs.collect --mixed (envs/collect_mixed.py) against a fake mixed env honouring the `envs` contract."""
+"""dem_jax.data.collect's mixed form (the default: one env for all tasks) against a fake mixed env honouring the
+`envs` contract."""
 import json
 
 import jax
@@ -6,9 +7,9 @@ import numpy as np
 import pytest
 
 import envs
-from envs import collect, collect_mixed
 
-from dem_jax.data import LeRobotDataset
+from dem_jax.data import LeRobotDataset, collect, collect_loop
+from dem_jax.data.lerobot import STATE_KEY
 from dem_jax.data.video import decode_video
 
 TASKS = ("OpenDrawer", "CloseFridge", "OpenCabinet")
@@ -60,6 +61,11 @@ def fake_act(state, key):
     return np.zeros((state.obs["state"].shape[0], 12), np.float32)
 
 
+def mixed(tasks, env, out, episodes, **kw):
+    """collect_env's mixed form at 16 px, no progress bar: the summaries."""
+    return collect_loop.collect_env(tasks, env, fake_act, out, episodes, 16, mixed=True, progress=False, **kw)
+
+
 def _rows(root):
     return [json.loads(x) for x in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
 
@@ -84,7 +90,7 @@ def test_one_env_fills_every_task_and_a_rerun_resumes(tmp_path, monkeypatch, cap
     the tasks still short, and a re-run continues the shared batch counter without repeating a batch."""
     made = []
     _patch_registry(monkeypatch, made)
-    args = ["--tasks", "all", "--out", str(tmp_path), "--resolution", "16", "--num-worlds", "6", "--mixed"]
+    args = ["--tasks", "all", "--out", str(tmp_path), "--resolution", "16", "--num-worlds", "6"]
     assert collect.main(args + ["--episodes", "4"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert len(made) == 1 and made[0].tasks == list(TASKS)   # one env for all tasks
@@ -96,7 +102,7 @@ def test_one_env_fills_every_task_and_a_rerun_resumes(tmp_path, monkeypatch, cap
         rows = _rows(tmp_path / task)
         assert {r["task_name"] for r in rows} == {task}
         for i in range(4):
-            state = ds.read_lowdim(i, (collect.STATE_KEY,))[collect.STATE_KEY]
+            state = ds.read_lowdim(i, (STATE_KEY,))[STATE_KEY]
             assert np.all(state[:, 0] == k)
         frames = decode_video(next((tmp_path / task / "videos").rglob("episode_000000.mp4")))
         assert abs(float(frames[0].mean()) - 40 * k) < 3
@@ -118,14 +124,13 @@ def test_one_env_fills_every_task_and_a_rerun_resumes(tmp_path, monkeypatch, cap
 def test_worlds_follow_the_tasks_still_short(tmp_path):
     """With one task complete beforehand, the batches give all worlds to the other two (w mod 2)."""
     env = FakeMixedEnv(TASKS, num_worlds=4)
-    collect_mixed.collect_mixed(["OpenDrawer"], FakeMixedEnv(["OpenDrawer"], 4), fake_act, tmp_path, 3, 16,
-                                progress=False)
-    summaries, timing = collect_mixed.collect_mixed(list(TASKS), env, fake_act, tmp_path, 3, 16, progress=False)
-    assert [s["new_episodes"] for s in summaries] == [0, 3, 3] and set(timing) == {"sim_s", "record_s"}
+    mixed(["OpenDrawer"], FakeMixedEnv(["OpenDrawer"], 4), tmp_path, 3)
+    summaries = mixed(list(TASKS), env, tmp_path, 3)
+    assert [s["new_episodes"] for s in summaries] == [0, 3, 3] and {"sim_s", "record_s"} <= set(summaries[0])
     assert all(set(k.tolist()) <= {1, 2} for k in env.resets)
-    assert collect_mixed.world_tasks(["a", "b"], 5) == ["a", "b", "a", "b", "a"]
+    assert collect_loop.world_tasks(["a", "b"], 5) == ["a", "b", "a", "b", "a"]
     with pytest.raises(ValueError, match="no task left"):
-        collect_mixed.world_tasks([], 3)
+        collect_loop.world_tasks([], 3)
 
 
 def test_a_crash_mid_batch_loses_nothing_committed_and_a_rerun_completes(tmp_path):
@@ -133,7 +138,7 @@ def test_a_crash_mid_batch_loses_nothing_committed_and_a_rerun_completes(tmp_pat
     episode), and a re-run fills every task from new batches."""
     env = FakeMixedEnv(TASKS, num_worlds=6, crash_at_call=6)  # step 5 is dispatched before step 4 is recorded
     with pytest.raises(KeyboardInterrupt):
-        collect_mixed.collect_mixed(list(TASKS), env, fake_act, tmp_path, 4, 16, progress=False)
+        mixed(list(TASKS), env, tmp_path, 4)
     before = {t: _rows(tmp_path / t) for t in TASKS}
     assert sum(map(len, before.values())) > 0   # some worlds succeeded before the crash (goals 2-8 steps)
     for t in TASKS:   # as many parquet files / videos as committed episodes; an empty dataset holds none
@@ -141,49 +146,28 @@ def test_a_crash_mid_batch_loses_nothing_committed_and_a_rerun_completes(tmp_pat
         assert len(list((tmp_path / t / "videos").rglob("*.mp4"))) == 2 * len(before[t])
         if before[t]:
             assert LeRobotDataset(tmp_path / t).num_episodes == len(before[t])
-    summaries, _ = collect_mixed.collect_mixed(list(TASKS), FakeMixedEnv(TASKS, 6), fake_act, tmp_path, 4, 16,
-                                               progress=False)
+    summaries = mixed(list(TASKS), FakeMixedEnv(TASKS, 6), tmp_path, 4)
     assert [s["episodes"] for s in summaries] == [4, 4, 4]
     for t in TASKS:
         rows = _rows(tmp_path / t)
         assert rows[:len(before[t])] == before[t] and min(int(r["batch"]) for r in rows[len(before[t]):]) >= 1
 
 
-def test_mixed_refuses_workers(tmp_path):
-    with pytest.raises(SystemExit):
-        collect.parse_args(["--mixed", "--workers", "2", "--out", str(tmp_path)])
-
-
 @pytest.mark.parametrize("mixed", [False, True])
-def test_training_collects_mixed_when_configured(tmp_path, monkeypatch, mixed):
-    """data.collect.mixed: train.py's collection runs one env for the missing tasks with num_worlds per task."""
+def test_training_collects_as_configured(tmp_path, monkeypatch, mixed):
+    """data.collect: train.py's collection calls dem_jax.data.collect.collect (a function, not argv strings), mixed
+    with num_worlds per task (all tasks in one batch) or one env per task."""
     from dem_jax.training.config_loader import load_config
     from dem_jax.training.data import generate_demos
 
     seen = []
-    monkeypatch.setattr(collect, "main", lambda argv: seen.append(argv) or 0)
+    monkeypatch.setattr(collect, "collect", lambda tasks, out, **kw: seen.append((tasks, out, kw)) or [])
     config = load_config("dem.py:mid")
     config.data.dataset_dir = str(tmp_path)
     config.data.collect.mixed = mixed
+    config.data.collect.preset = "ultrafast"
     generate_demos(config, list(TASKS))
-    argv = seen[0]
-    worlds = int(argv[argv.index("--num-worlds") + 1])
-    assert ("--mixed" in argv) == mixed
-    assert worlds == config.data.collect.num_worlds * (3 if mixed else 1)
-    assert argv[argv.index("--workers") + 1] == ("1" if mixed else str(config.data.collect.workers))
-    assert "--encode-procs" not in argv and argv[argv.index("--preset") + 1] == "veryfast"
-
-
-def test_training_collection_passes_encoder_options(tmp_path, monkeypatch):
-    """data.collect.encode_procs / preset reach envs.collect's --encode-procs / --preset, which parses them."""
-    from dem_jax.training.config_loader import load_config
-    from dem_jax.training.data import generate_demos
-
-    seen = []
-    monkeypatch.setattr(collect, "main", lambda argv: seen.append(argv) or 0)
-    config = load_config("dem.py:mid")
-    config.data.dataset_dir = str(tmp_path)
-    config.data.collect.encode_procs, config.data.collect.preset = 3, "ultrafast"
-    generate_demos(config, list(TASKS))
-    args = collect.parse_args(seen[0])
-    assert (args.encode_procs, args.preset) == (3, "ultrafast")
+    tasks, out, kw = seen[0]
+    assert tasks == list(TASKS) and out == str(tmp_path) and kw["mixed"] == mixed
+    assert kw["num_worlds"] == config.data.collect.num_worlds * (3 if mixed else 1)
+    assert (kw["episodes"], kw["resolution"], kw["preset"]) == (50, 128, "ultrafast")

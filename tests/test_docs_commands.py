@@ -18,7 +18,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-TOOLS = ["train.py", "evaluate.py", *(f"envs/{n}.py" for n in ("bench", "collect", "expert_eval", "view")),
+TOOLS = ["train.py", "evaluate.py", *(f"envs/{n}.py" for n in ("bench", "expert_eval", "view")),
+         "dem_jax/data/collect.py",
          *(f"dem_jax/{n}.py" for n in ("bench", "profiling", "training/bench", "training/curves", "data/bench",
                                        "evaluation/bench")),
          *(f"benchmarks/{n}.py" for n in ("collect_record", "device_assets", "eval_split", "host_overhead",
@@ -148,7 +149,7 @@ def test_documented_command_parses(argv, monkeypatch, capsys):
     ["evaluate.py", "--random-init", "dem.py:tiny", "--set", "model.hed=foo"],
     ["evaluate.py", "--random-init", "dem.py:tiny", "--set", "batch_size=0"],
     ["-m", "envs.bench", "--wrolds", "16"],
-    ["-m", "envs.collect", "--tasks", "OpenDrawr"],
+    ["-m", "dem_jax.data.collect", "--tasks", "OpenDrawr"],
     ["-m", "envs.expert_eval", "--seeds", "200"],  # not a multiple of --batch 16
     ["-m", "envs.view", "--task", "OpenDrawer"],  # neither --out nor --grid
     ["-m", "dem_jax.training.bench", "--config", "dem.py:tiny", "--config.total_steps=0"],

@@ -9,7 +9,7 @@ import pytest
 
 import envs
 from dem_jax.data.video import decode_video
-from dem_jax.evaluation import report, seeds
+from dem_jax.evaluation import plot, report, seeds
 from dem_jax.evaluation.video import compose_frames, title_bar, write_episode_video
 
 
@@ -113,7 +113,7 @@ def test_markdown_table_layout(tmp_path):
     row = dict(zip(cols, cells))
     assert row["drawers"] == "75.0 [30.1, 95.4] (3/4)" and row["doors"] == "–"
     assert row["buttons"] == "0.0 [0.0, 65.8] (0/2)" and "±" not in md
-    paths = report.write_reports(r, tmp_path, envs.CATEGORIES)
+    paths = plot.write_reports(r, tmp_path, envs.CATEGORIES)
     loaded = json.loads(paths["json"].read_text())
     assert loaded["tasks"]["OpenDrawer"]["successes"] == 3
     assert loaded["tasks"]["OpenDrawer"]["ci95"] == pytest.approx([0.3006, 0.9544], abs=1e-4)
@@ -196,7 +196,7 @@ def test_seed_ranges_are_disjoint_and_demo_default():
     assert seeds.seed_split(0) == "demo" and seeds.seed_split(2 ** 30) == "eval"
     with pytest.raises(ValueError):
         seeds.seed_split(-1)
-    # envs.collect builds its envs with the envs.make default seed_offset: the demo range.
+    # dem_jax.data.collect builds its envs with the envs.make default seed_offset: the demo range.
     for task in envs.TASKS:
         assert envs.default_config(task)["seed_offset"] == seeds.DEMO_SEED_OFFSET
 

@@ -6,6 +6,8 @@
 * :mod:`~dem_jax.data.loader` — ``DataLoader`` yielding numpy training batches.
 * :mod:`~dem_jax.data.stats` — normalisation statistics (meta/stats.json).
 * :mod:`~dem_jax.data.errors` — ``DatasetError`` naming the bad file and field.
+* :mod:`~dem_jax.data.collect` — scripted-expert demonstrations from the `envs` simulator
+  (``python -m dem_jax.data.collect``; the batch loop in ``collect_loop``, the recording in ``recording``).
 """
 from dem_jax.data.errors import DatasetError
 from dem_jax.data.kitchen_demos import (DEFAULT_CAMERAS, KitchenDemosDataset, find_datasets,

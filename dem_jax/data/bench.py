@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from dem_jax.argtypes import float_at_least, int_at_least
+from envs.argtypes import float_at_least, int_at_least
 from dem_jax.data.loader import DataLoader
 from dem_jax.data.synthetic import make_synthetic_dataset
 
@@ -49,7 +49,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--epochs", type=float_at_least(0.0, strict=True), default=1.0)
     p.add_argument("--shard-episodes", type=int_at_least(1), default=None, help="default: sized by cache_gb")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
-                   help="auto: what envs.collect writes (yuv444p below 128 px, else yuv420p)")
+                   help="auto: what dem_jax.data.collect writes (yuv444p below 128 px, else yuv420p)")
     return p.parse_args(argv)
 
 

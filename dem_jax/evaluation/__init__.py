@@ -9,7 +9,8 @@ with binomial standard errors (the paper's Table I), episode lengths, policy-cal
 from dem_jax.evaluation.checkpoint import load_policy, random_init_policy
 from dem_jax.evaluation.hook import Evaluator, flat_metrics, make_training_evaluator
 from dem_jax.evaluation.policies import REFERENCE_POLICIES, PolicyFn, from_policy, reference_policy
-from dem_jax.evaluation.report import table_markdown, to_markdown, write_reports
+from dem_jax.evaluation.plot import write_reports
+from dem_jax.evaluation.report import table_markdown, to_markdown
 from dem_jax.evaluation.rollout import Rollout
 from dem_jax.evaluation.runner import EvalCache, evaluate
 from dem_jax.evaluation.seeds import DEMO_SEED_OFFSET, EVAL_SEED_OFFSET

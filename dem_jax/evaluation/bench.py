@@ -18,7 +18,7 @@ import sys
 import time
 
 import dem_jax  # noqa: F401  (XLA flags first)
-from dem_jax.argtypes import int_at_least, parsed_tasks
+from envs.argtypes import int_at_least, parsed_tasks
 
 
 def _host_mb() -> tuple[float, float]:

@@ -8,10 +8,11 @@ pyplot state, no display, safe in threads), written atomically.
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Collection, Mapping, Sequence
 
-from dem_jax.evaluation.report import interval
+from dem_jax.evaluation.report import interval, json_default, to_markdown
 
 # one colour per category, in Table I order (matplotlib's tab10)
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
@@ -76,3 +77,17 @@ def write_success_plot(result: dict, path: str | Path, categories: Mapping[str, 
     path = Path(path)
     atomic_write_bytes(path, buf.getvalue())
     return path
+
+
+def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]],
+                  implemented: Collection[str] | None = None) -> dict:
+    """Write ``results.json``, ``results.png`` (success per task, :func:`write_success_plot`) and
+    ``results.md`` (showing the picture) into ``out_dir``, each atomically; returns their paths."""
+    from dem_jax.data.lerobot import atomic_write_text
+    out = Path(out_dir)
+    paths = {"json": out / "results.json", "plot": out / "results.png", "markdown": out / "results.md"}
+    atomic_write_text(paths["json"], json.dumps(result, indent=1, default=json_default) + "\n")
+    write_success_plot(result, paths["plot"], categories)
+    atomic_write_text(paths["markdown"], to_markdown(result, categories, image=paths["plot"].name,
+                                                       implemented=implemented))
+    return paths

@@ -11,7 +11,6 @@ same number of episodes). Categories without an evaluated task show "–".
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Collection, Mapping, Sequence
@@ -179,21 +178,6 @@ def coverage_line(result: dict, categories: Mapping[str, Sequence[str]],
             f"evaluated tasks ({pooled}).")
     line += f" Not evaluated: {', '.join(skipped)}." if skipped else ""
     return line + (f" Not implemented yet: {', '.join(absent)}." if absent else "")
-
-
-def write_reports(result: dict, out_dir: str | Path, categories: Mapping[str, Sequence[str]],
-                  implemented: Collection[str] | None = None) -> dict:
-    """Write ``results.json``, ``results.png`` (success per task, :mod:`dem_jax.evaluation.plot`) and
-    ``results.md`` (showing the picture) into ``out_dir``, each atomically; returns their paths."""
-    from dem_jax.data.lerobot import atomic_write_text
-    from dem_jax.evaluation.plot import write_success_plot
-    out = Path(out_dir)
-    paths = {"json": out / "results.json", "plot": out / "results.png", "markdown": out / "results.md"}
-    atomic_write_text(paths["json"], json.dumps(result, indent=1, default=json_default) + "\n")
-    write_success_plot(result, paths["plot"], categories)
-    atomic_write_text(paths["markdown"], to_markdown(result, categories, image=paths["plot"].name,
-                                                       implemented=implemented))
-    return paths
 
 
 def json_default(x):

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax.argtypes import task_names
+from envs.argtypes import task_names
 from dem_jax.evaluation import report
 from dem_jax.evaluation.policies import REFERENCE_POLICIES, PolicyFn, reference_policy
 from dem_jax.evaluation.policy_program import PolicyPrograms

@@ -1,7 +1,7 @@
 """Layout seed ranges: demonstrations and closed-loop evaluation never share a kitchen.
 
 ``envs.KitchenEnv.reset`` draws each world's layout seed as ``randint(0, SEED_SPAN) + seed_offset``
-(int32). Demonstrations (``envs/collect.py``, ``envs.make`` default) use ``seed_offset = 0``, i.e. seeds
+(int32). Demonstrations (``dem_jax/data/collect.py``, ``envs.make`` default) use ``seed_offset = 0``, i.e. seeds
 in ``[0, 2**30)``; evaluation uses ``seed_offset = 2**30``, i.e. seeds in ``[2**30, 2**31)``. The two
 half-open ranges are disjoint and both fit int32.
 """

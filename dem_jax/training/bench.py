@@ -13,7 +13,7 @@ import json
 import sys
 import time
 
-from dem_jax.argtypes import int_at_least
+from envs.argtypes import int_at_least
 
 
 def run_bench(config, steps: int = 10, warmup: int = 2) -> dict:

@@ -8,8 +8,8 @@ std); ``instructions[i]`` the text of ``task_index`` i (every language token is 
 
 * ``"synthetic"`` - :class:`dem_jax.training.synthetic_data.SyntheticSource` (tests, benchmark);
 * ``"lerobot"``   - the kitchen demonstrations under ``data.dataset_dir`` (the dem_jax.data loader). With
-  ``data.generate_if_missing`` and no dataset yet, the scripted experts first collect them (envs/collect.py).
-  Datasets that envs.collect recorded on another kitchen model than the current one get a warning
+  ``data.generate_if_missing`` and no dataset yet, the scripted experts first collect them (dem_jax/data/collect.py).
+  Datasets that dem_jax.data.collect recorded on another kitchen model than the current one get a warning
   (``kitchen_provenance``; their images show an older scene than the evaluation env renders), and the workdir gets
   ``data_kitchen.json`` with every dataset's kitchen, which ``evaluate.py --checkpoint`` compares with its own.
 """
@@ -59,7 +59,7 @@ def _lerobot(config, per_process_batch: int, workdir=None):
                else ([] if any(root.glob("**/meta/info.json")) else ["<any>"]))
     if missing:
         raise DatasetError(root, f"no dataset for {missing}; collect demonstrations first "
-                                "(python -m envs.collect) or set --config.data.generate_if_missing=True "
+                                "(python -m dem_jax.data.collect) or set --config.data.generate_if_missing=True "
                                 "with data.tasks")
     prov = kitchen_provenance(dataset_dirs(config))
     if workdir is not None and jax.process_index() == 0:   # evaluate.py --checkpoint compares it with its kitchen
@@ -94,10 +94,10 @@ def recorded_episodes(root: Path) -> int:
 
 def kitchen_provenance(dirs) -> dict:
     """``{"kitchen": the current kitchen's fingerprint or None, "datasets": {dir: fingerprint}}`` for the datasets
-    among ``dirs`` that envs.collect recorded ("" for one from before fingerprints; datasets from elsewhere, without
+    among ``dirs`` that dem_jax.data.collect recorded ("" for one from before fingerprints; datasets from elsewhere, without
     meta/collect.json, are left out), with a warning on stdout for each one recorded on another kitchen
     (``envs.kitchen_mjcf.Kitchen.fingerprint``): its images show an older scene than the evaluation env renders."""
-    from envs.collect import dataset_kitchen
+    from dem_jax.data.collect_loop import dataset_kitchen
     recorded = {str(p): dataset_kitchen(p) for p in dirs}
     recorded = {p: k for p, k in recorded.items() if k is not None}
     prov = {"kitchen": None, "datasets": recorded}
@@ -115,7 +115,7 @@ def kitchen_provenance(dirs) -> dict:
         print(f"[data] warning: {len(stale)} of {len(recorded)} datasets were recorded on another kitchen model "
               f"than the current one ({current}): {names}. Their images show an older kitchen than the one a "
               "policy is evaluated in; to collect them again, delete them (data.generate_if_missing then "
-              "regenerates them) or run python -m envs.collect", flush=True)
+              "regenerates them) or run python -m dem_jax.data.collect", flush=True)
     return prov
 
 
@@ -130,18 +130,12 @@ def named_datasets(prov: dict, paths) -> str:
 
 
 def generate_demos(config, tasks: list[str]) -> None:
-    """Collect ``data.collect.episodes_per_task`` scripted-expert demos for ``tasks`` (envs/collect.py)."""
-    from envs import collect
+    """Collect ``data.collect.episodes_per_task`` scripted-expert demos for ``tasks`` (dem_jax.data.collect)."""
+    from dem_jax.data.collect import collect
     d, c = config.data, config.data.collect
     print(f"[data] no demonstrations for {tasks} under {d.dataset_dir}: collecting {c.episodes_per_task} "
           "per task with the scripted experts", flush=True)
-    mixed = bool(c.get("mixed", False))   # one env for all tasks: num_worlds per task, all in one batch
-    rc = collect.main(["--tasks", ",".join(tasks), "--episodes", str(c.episodes_per_task),
-                       "--out", str(d.dataset_dir), "--resolution", str(d.image_size),
-                       "--num-worlds", str(c.num_worlds * (len(tasks) if mixed else 1)), "--seed", str(c.seed),
-                       "--workers", str(1 if mixed else c.get("workers", 1)),
-                       "--preset", str(c.get("preset", "veryfast"))] + (["--mixed"] if mixed else [])
-                      + (["--refill"] if mixed and c.get("refill", False) else [])
-                      + (["--encode-procs", str(c.encode_procs)] if c.get("encode_procs", 0) else []))
-    if rc:
-        raise RuntimeError(f"demonstration collection failed (envs.collect exit code {rc})")
+    mixed = bool(c.get("mixed", True))   # one env for all tasks: num_worlds per task, all in one batch
+    collect(list(tasks), d.dataset_dir, episodes=int(c.episodes_per_task), resolution=int(d.image_size),
+            num_worlds=int(c.num_worlds) * (len(tasks) if mixed else 1), mixed=mixed, seed=int(c.seed),
+            preset=str(c.get("preset", "veryfast")))
