@@ -98,7 +98,7 @@ PY
     run timeout 110 python -m dem_jax.bench latency --config full --rows per-step --json "$OUT/lat_perstep.json" \
       --variants "$best"
     [ "${PROFILE:-1}" = 0 ] && exit 0  # PROFILE=0: no profile
-    run timeout 110 python -m dem_jax.profiling --config full --variant "$best" --calls 30 --out /root/work/prof
+    run timeout 110 python -m dem_jax.bench.profiling --config full --variant "$best" --calls 30 --out /root/work/prof
     cp /root/work/prof/profile_summary.json "$OUT/prof_best.json"; gzip -c /root/work/prof/hlo.txt > "$OUT/hlo_best.txt.gz" ;;
   train)
     bash benchmarks/gpu_run.sh install || exit 1

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from envs.argtypes import int_at_least
-from dem_jax.bench import INSTRUCTION, bench_policy
+from dem_jax.bench.latency import INSTRUCTION, bench_policy
 
 
 def host_ms(fn, calls: int) -> float:

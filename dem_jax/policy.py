@@ -12,44 +12,26 @@ Where a policy comes from (the same ``act`` for all three):
 * ``Policy.create(config, rng, norm_stats=None)``: random init of any config tree (``configs/*.py``);
 * ``dem_jax.torch_io.load_dem(path)``: an official ``dem-v1`` file.
 
-:class:`InferenceOptions` holds the speed switches (compute dtype, ConvNeXt implementation, precomputed head
+:class:`InferenceOptions` (:mod:`dem_jax.inference.options`) holds the speed switches (compute dtype, ConvNeXt implementation, precomputed head
 constants, packed weights, language per step); their defaults are the measured winners (docs/performance.md).
 """
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import config as config_lib
-from dem_jax import inference_weights
+from dem_jax.inference import weights as inference_weights
+from dem_jax.inference.options import InferenceOptions
+from dem_jax.inference.packing import unpack
 from dem_jax.model import DEMModel, dtype, normalizers
 from dem_jax.normalization import ChainedNormalizer, Normalizer, fit_chain
-from dem_jax.packing import unpack
 
-
-@dataclasses.dataclass(frozen=True)
-class InferenceOptions:
-    """How :meth:`Policy.act` runs (none of it changes the weights; every option gives the same actions up to the
-    compute dtype). Defaults: the fastest measured cached call (docs/performance.md, "Inference")."""
-    dtype: str = "bfloat16"          # vision + head compute dtype ("bfloat16" | "float32"); weights cast once
-    vision_depthwise: str = "taps"   # ConvNeXt 7x7 depthwise: "taps" (fused) | "conv" | "mixed" | "pallas"
-    vision_downsample: str = "conv"  # ConvNeXt stem / downsample convs: "conv" (cuDNN on GPU) | "matmul"
-    vision_fold: bool = False        # ConvNeXt blocks' LN affine + gamma folded into their matmuls at load
-    fast_head: bool = True           # MeanFlow: AdaLN modulations precomputed at load, one K|V matmul for all blocks
-    packed_weights: bool = True      # vision/head weights passed as one buffer per dtype (fewer jit arguments;
-    #                                  H200 run D: cached call 3.40 -> 2.70 ms, per-step 6.43 -> 4.79 ms)
-    packed_max_elems: int | None = None  # with packed_weights: pack only weights of <= this many elements
-    language_per_step: bool = False  # the language encoder runs inside the call on token ids (the paper's
-    #                                  "per-step" row) instead of cached tokens
-    nfe: int | None = None           # sampler steps (None: the config's model.num_sample_steps)
-
-    def replace(self, **kw) -> "InferenceOptions":
-        return dataclasses.replace(self, **kw)
+__all__ = ["InferenceOptions", "Policy"]
 
 
 def _as_input(x, dtype):
@@ -144,7 +126,7 @@ class Policy:
 
     # ------------------------------------------------------------------ prepared weights
     def inference_params(self) -> dict:
-        """``params`` prepared for inference (:func:`dem_jax.inference_weights.prepare`: cast to the compute dtype,
+        """``params`` prepared for inference (:func:`dem_jax.inference.weights.prepare`: cast to the compute dtype,
         folded, the fast head's constants), cached until ``params`` or one of its top-level entries is replaced."""
         key = (id(self.params),) + tuple(id(v) for v in self.params.values())
         if self._infer_cache is None or self._infer_cache[0] != key:

@@ -25,17 +25,17 @@ BAD = [  # (module, argv, text the usage error must contain)
     ("dem_jax.data.collect", ["--patience", "-1"], "argument --patience: must be a finite number >= 0.0, got -1"),
     ("dem_jax.data.collect", ["--encode-threads", "-1"], "argument --encode-threads: must be >= 0, got -1"),
     ("dem_jax.data.collect", ["--tasks", "Nope", "--out", "unused"], "unknown or unimplemented tasks ['Nope']"),
-    ("dem_jax.bench", ["latency", "--batch", "8,0"], "argument --batch: must be >= 1, got 0"),
-    ("dem_jax.bench", ["latency", "--batch", ","], "argument --batch: must be a comma-separated list"),
-    ("dem_jax.bench", ["latency", "--iters", "0"], "argument --iters: must be >= 1, got 0"),
-    ("dem_jax.profiling", ["--out", "p", "--calls", "0"], "argument --calls: must be >= 1, got 0"),
-    ("dem_jax.training.bench", ["--config", "dem.py:tiny", "--steps", "0"], "argument --steps: must be >= 1"),
-    ("dem_jax.data.bench", ["--epochs", "0"], "argument --epochs: must be a finite number > 0.0, got 0"),
-    ("dem_jax.data.bench", ["--workers", "2", "0"], "argument --workers: must be >= 1, got 0"),
+    ("dem_jax.bench.latency", ["latency", "--batch", "8,0"], "argument --batch: must be >= 1, got 0"),
+    ("dem_jax.bench.latency", ["latency", "--batch", ","], "argument --batch: must be a comma-separated list"),
+    ("dem_jax.bench.latency", ["latency", "--iters", "0"], "argument --iters: must be >= 1, got 0"),
+    ("dem_jax.bench.profiling", ["--out", "p", "--calls", "0"], "argument --calls: must be >= 1, got 0"),
+    ("dem_jax.bench.training", ["--config", "dem.py:tiny", "--steps", "0"], "argument --steps: must be >= 1"),
+    ("dem_jax.bench.data", ["--epochs", "0"], "argument --epochs: must be a finite number > 0.0, got 0"),
+    ("dem_jax.bench.data", ["--workers", "2", "0"], "argument --workers: must be >= 1, got 0"),
     ("evaluate", ["--policy", "zero", "--videos", "-1"], "argument --videos: must be >= 0, got -1"),
     ("evaluate", ["--policy", "zero", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
-    ("dem_jax.evaluation.bench", ["--num-envs", "0"], "argument --num-envs: must be >= 1, got 0"),
-    ("dem_jax.evaluation.bench", ["--tasks", "Nope", "--policy", "zero"], "unknown or unimplemented tasks"),
+    ("dem_jax.bench.evaluation", ["--num-envs", "0"], "argument --num-envs: must be >= 1, got 0"),
+    ("dem_jax.bench.evaluation", ["--tasks", "Nope", "--policy", "zero"], "unknown or unimplemented tasks"),
 ]
 
 
@@ -77,9 +77,9 @@ def test_task_names():
 def test_evaluation_bench_reports_a_policy_it_cannot_build_in_one_line(tmp_path, monkeypatch):
     """The default tiny policy rejects a resolution off its stride: one line naming the tool, no traceback."""
     monkeypatch.chdir(tmp_path)
-    from dem_jax.evaluation.bench import main
+    from dem_jax.bench.evaluation import main
     with pytest.raises(SystemExit) as e:
         main(["--resolution", "24", "--repeats", "1", "--episodes", "1", "--num-envs", "1"])
     assert isinstance(e.value.code, str), e.value.code
-    assert e.value.code.startswith("python -m dem_jax.evaluation.bench: image_size 24 is not a multiple"), e.value.code
+    assert e.value.code.startswith("python -m dem_jax.bench.evaluation: image_size 24 is not a multiple"), e.value.code
     assert list(tmp_path.iterdir()) == []

@@ -6,7 +6,8 @@ import pytest
 
 from _tiny import tiny_config
 from dem_jax.policy import InferenceOptions, Policy
-from dem_jax.vision import build_vision, fold_convnext
+from dem_jax.inference.convnext_fold import fold_convnext
+from dem_jax.vision import build_vision
 
 
 def _params(spec, seed=1):

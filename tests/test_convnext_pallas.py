@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dem_jax.bench import parse_variant
+from dem_jax.bench.latency import parse_variant
 from _tiny import tiny_config
 from dem_jax.policy import InferenceOptions, Policy
 from dem_jax.vision import build_vision
-from dem_jax.vision import convnext_pallas as kp
+from dem_jax.inference import convnext_pallas as kp
 
 
 @pytest.mark.parametrize("depthwise,downsample", [("pallas", "matmul"), ("taps", "matmul"), ("mixed", "conv")])

@@ -20,8 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 TOOLS = ["train.py", "evaluate.py", *(f"envs/{n}.py" for n in ("bench", "expert_eval", "view")),
          "dem_jax/data/collect.py",
-         *(f"dem_jax/{n}.py" for n in ("bench", "profiling", "training/bench", "training/curves", "data/bench",
-                                       "evaluation/bench")),
+         "dem_jax/bench/__main__.py", "dem_jax/training/curves.py",
+         *(f"dem_jax/bench/{n}.py" for n in ("profiling", "training", "data", "evaluation")),
          *(f"benchmarks/{n}.py" for n in ("collect_record", "device_assets", "eval_split", "host_overhead",
                                              "pack_wheels", "policy_call"))]
 # placeholders the docs use, and what stands in for them here
@@ -88,7 +88,10 @@ def _load(target: str):
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
         return module
-    return importlib.import_module(target)
+    module = importlib.import_module(target)
+    if hasattr(module, "__path__"):   # python -m a package: its __main__
+        module = importlib.import_module(target + ".__main__")
+    return module
 
 
 _TRAIN = {}
@@ -130,8 +133,14 @@ def parse_command(argv: list[str], monkeypatch) -> None:
 COMMANDS = documented_commands()
 
 
+def _path(module: str) -> str:
+    """The file ``python -m module`` runs."""
+    path = module.replace(".", "/")
+    return path + "/__main__.py" if (ROOT / path).is_dir() else path + ".py"
+
+
 def test_the_docs_show_commands_of_every_tool():
-    targets = {argv[1].replace(".", "/") + ".py" if argv[0] == "-m" else argv[0] for _, argv in COMMANDS}
+    targets = {_path(argv[1]) if argv[0] == "-m" else argv[0] for _, argv in COMMANDS}
     assert set(TOOLS) <= targets, sorted(set(TOOLS) - targets)
     # the README's two set-up commands end in the main job and the tests
     readme = [line for line in _shell_lines((ROOT / "README.md").read_text())[:8] if "python" in line]
@@ -152,9 +161,9 @@ def test_documented_command_parses(argv, monkeypatch, capsys):
     ["-m", "dem_jax.data.collect", "--tasks", "OpenDrawr"],
     ["-m", "envs.expert_eval", "--seeds", "200"],  # not a multiple of --batch 16
     ["-m", "envs.view", "--task", "OpenDrawer"],  # neither --out nor --grid
-    ["-m", "dem_jax.training.bench", "--config", "dem.py:tiny", "--config.total_steps=0"],
-    ["-m", "dem_jax.profiling", "--variant", "taps+pakced", "--out", "x"],
-    ["-m", "dem_jax.profiling"],  # --out is required
+    ["-m", "dem_jax.bench.training", "--config", "dem.py:tiny", "--config.total_steps=0"],
+    ["-m", "dem_jax.bench.profiling", "--variant", "taps+pakced", "--out", "x"],
+    ["-m", "dem_jax.bench.profiling"],  # --out is required
     ["-m", "dem_jax.bench", "latency", "--variants", "taps,nope"],
 ])
 def test_a_stale_command_fails(argv, monkeypatch, capsys):

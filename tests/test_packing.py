@@ -1,9 +1,9 @@
-"""dem_jax.packing and InferenceOptions.packed_weights: one buffer per dtype, same tree, same actions."""
+"""dem_jax.inference.packing and InferenceOptions.packed_weights: one buffer per dtype, same tree, same actions."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax.packing import ALIGN, pack, unpack
+from dem_jax.inference.packing import ALIGN, pack, unpack
 from _tiny import tiny_config
 from dem_jax.policy import InferenceOptions, Policy
 

@@ -1,7 +1,7 @@
-"""dem_jax.profiling: HLO metadata lookup, layer folding and the per-part device-time table."""
+"""dem_jax.bench.profiling: HLO metadata lookup, layer folding and the per-part device-time table."""
 import pytest
 
-from dem_jax.profiling import fold, op_names, summarise
+from dem_jax.bench.profiling import fold, op_names, summarise
 
 HLO = """HloModule jit__act_impl
 

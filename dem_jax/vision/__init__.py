@@ -16,7 +16,6 @@ import jax.numpy as jnp
 from dem_jax.checkpoints import hf
 from dem_jax.vision.convnext import (ConvNeXt, ConvNeXtConfig, convnext_config, convnext_rules,
                                      stage_stride)
-from dem_jax.vision.convnext_fold import fold_convnext
 from dem_jax.vision.preprocess import preprocess_images
 from dem_jax.vision.vit import DINOv3ViT, ViTConfig, vit_config, vit_rules
 
@@ -106,7 +105,7 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
       depthwise: ConvNeXt 7x7 depthwise-conv implementation (``convnext.DEPTHWISE_IMPLS``; same params;
         ``"pallas"`` is inference-only). downsample: ConvNeXt stem / downsample convs,
         ``"conv"`` or ``"matmul"`` (same params). folded: ConvNeXt blocks for params from
-        :func:`fold_convnext` (LN affine and gamma inside the matmuls; inference).
+        :func:`dem_jax.inference.convnext_fold.fold_convnext` (LN affine and gamma inside the matmuls; inference).
     """
     if name not in NAMES:
         raise ValueError(f"unknown vision encoder {name!r}; choose from {NAMES}")
@@ -131,4 +130,4 @@ def build_vision(name: str, image_size: int = 256, *, dtype: Any = jnp.float32,
 
 
 __all__ = ["NAMES", "VisionSpec", "build_vision", "ConvNeXt", "ConvNeXtConfig", "convnext_config",
-           "DINOv3ViT", "ViTConfig", "vit_config", "fold_convnext", "preprocess_images"]
+           "DINOv3ViT", "ViTConfig", "vit_config", "preprocess_images"]

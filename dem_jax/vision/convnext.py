@@ -89,7 +89,7 @@ def _ln(eps, dtype, name, affine=True):
 
 
 #: "conv": grouped lax.conv; "taps": 49 fused shifted multiply-adds; "pallas": a Pallas (Triton) kernel,
-#: one program per (image, row, channel tile) (:mod:`dem_jax.vision.convnext_pallas`; inference only);
+#: one program per (image, row, channel tile) (:mod:`dem_jax.inference.convnext_pallas`; inference only);
 #: "mixed": conv in stages 1-2, taps in stages 3-4 (H200 run D: a taps fusion took 54 / 30 / 11 us on
 #: the 64^2 / 32^2 / 16^2 maps of two 256-px images, its time growing with the map). Same params for all.
 DEPTHWISE_IMPLS = ("conv", "taps", "pallas", "mixed")
@@ -119,7 +119,7 @@ class PatchConv(nn.Module):
 
 class DepthwiseConv7(nn.Module):
     """7x7 depthwise conv (padding 3, bias), NHWC, as 49 shifted multiply-adds (``impl="taps"``) or the
-    Pallas kernel (``impl="pallas"``, :func:`dem_jax.vision.convnext_pallas.dwconv`; no gradients).
+    Pallas kernel (``impl="pallas"``, :func:`dem_jax.inference.convnext_pallas.dwconv`; no gradients).
 
     Same parameters as ``nn.Conv(C, (7, 7), feature_group_count=C)`` (``kernel [7, 7, 1, C]``,
     ``bias [C]``), so checkpoints are shared; XLA fuses the taps into one elementwise kernel, which on
@@ -137,7 +137,7 @@ class DepthwiseConv7(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (self.dim,))
         x = x.astype(self.dtype)
         if self.impl == "pallas":
-            from dem_jax.vision.convnext_pallas import dwconv
+            from dem_jax.inference.convnext_pallas import dwconv
             return dwconv(x, kernel.astype(self.dtype), bias.astype(self.dtype))
         k = kernel.astype(self.dtype)
         h, w = x.shape[1], x.shape[2]
@@ -154,7 +154,7 @@ class ConvNeXtBlock(nn.Module):
 
     ``depthwise``: ``"conv"`` (grouped ``lax.conv``), ``"taps"`` or ``"pallas"`` (:class:`DepthwiseConv7`);
     same params. ``folded``: the LN's scale / bias live in ``pointwise_conv1`` and gamma in
-    ``pointwise_conv2`` (params of :func:`dem_jax.vision.convnext_fold.fold_convnext`; inference only).
+    ``pointwise_conv2`` (params of :func:`dem_jax.inference.convnext_fold.fold_convnext`; inference only).
     """
 
     dim: int
@@ -222,7 +222,7 @@ class ConvNeXt(nn.Module):
       depthwise: implementation of the blocks' 7x7 depthwise convs, one of :data:`DEPTHWISE_IMPLS` (the
         Pallas ones are inference-only: no gradients). downsample: stem / downsample convs, one of
         :data:`DOWNSAMPLE_IMPLS`. Same params for every choice. folded: blocks without LN affine and gamma,
-        for params from :func:`dem_jax.vision.convnext_fold.fold_convnext` (inference).
+        for params from :func:`dem_jax.inference.convnext_fold.fold_convnext` (inference).
     ``__call__(x [B, H, W, 3] float in [0, 1]) -> tokens float32 [B, N, C]``.
     """
 

@@ -12,7 +12,7 @@
   or a fine-tuned tower).
 
 ``pack_call(prepared, options) -> (buffers, layout)`` packs what the per-call program reads into one buffer
-per dtype (:mod:`dem_jax.packing`; ``options.packed_max_elems`` keeps large leaves separate).
+per dtype (:mod:`dem_jax.inference.packing`; ``options.packed_max_elems`` keeps large leaves separate).
 """
 from __future__ import annotations
 
@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from dem_jax.heads.meanflow import sample_times
 from dem_jax.heads.transformer import inference_constants
 from dem_jax.model import DTYPES, dtype  # noqa: F401  (re-exported: the compute-dtype names)
-from dem_jax.packing import pack
-from dem_jax.vision import fold_convnext
+from dem_jax.inference.packing import pack
+from dem_jax.inference.convnext_fold import fold_convnext
 
 
 def cast_floating(tree: Any, dtype) -> Any:
@@ -51,6 +51,6 @@ def prepare(params: dict, options, model, nfe: int) -> dict:
 
 def pack_call(prepared: dict, options) -> tuple[dict, tuple]:
     """The per-call weights of ``prepared`` (vision, head, head_fast, an in-call language tower) -> (buffers,
-    layout) of :func:`dem_jax.packing.pack`."""
+    layout) of :func:`dem_jax.inference.packing.pack`."""
     names = ("vision", "head", "head_fast", "language")
     return pack({k: prepared[k] for k in names if k in prepared}, options.packed_max_elems)

@@ -1,6 +1,6 @@
 """Evaluation throughput and memory over repeated evaluations (prints numbers; asserts nothing).
 
-    python -m dem_jax.evaluation.bench --tasks OpenDrawer,NavigateKitchen --episodes 16 --resolution 64 \
+    python -m dem_jax.bench.evaluation --tasks OpenDrawer,NavigateKitchen --episodes 16 --resolution 64 \
         --repeats 5 [--policy expert]     # or --checkpoint runs/tiny
 
 Without ``--checkpoint`` / ``--policy`` the policy is the ``dem.py:tiny`` architecture (test ConvNeXt,
@@ -75,9 +75,9 @@ def main(argv=None) -> int:
         else:
             policy = load_policy(args.checkpoint) if args.checkpoint else tiny_policy(args.resolution)[0]
     except CheckpointError as e:
-        sys.exit(f"python -m dem_jax.evaluation.bench: --checkpoint {args.checkpoint}: {e}")
+        sys.exit(f"python -m dem_jax.bench.evaluation: --checkpoint {args.checkpoint}: {e}")
     except ValueError as e:  # the tiny policy rejects the settings, e.g. a --resolution off its stride
-        sys.exit(f"python -m dem_jax.evaluation.bench: {e}")
+        sys.exit(f"python -m dem_jax.bench.evaluation: {e}")
 
     def make_params(i):  # fresh params per repeat, as a training hook sees them
         if args.policy:

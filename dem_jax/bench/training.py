@@ -1,4 +1,4 @@
-"""Benchmark the train step of any config: ``python -m dem_jax.training.bench --config dem.py:tiny``.
+"""Benchmark the train step of any config: ``python -m dem_jax.bench.training --config dem.py:tiny``.
 
 Prints (and with ``--json`` writes) the compile time, the mean/median train-step wall time [ms], the peak
 device memory (where the backend reports it) and the throughput [samples/s] at the config's global batch over
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
         result = {"config": args.config, "overrides": args.overrides,
                   **run_bench(args.loaded, steps=args.steps, warmup=args.warmup)}
     except ConfigError as e:  # what only the builders know (an unknown head, a batch the devices do not divide)
-        sys.exit(f"python -m dem_jax.training.bench: {e}")
+        sys.exit(f"python -m dem_jax.bench.training: {e}")
     print(json.dumps(result, indent=1))
     if args.json:
         with open(args.json, "w") as f:

@@ -1,8 +1,8 @@
 """Where a policy call's device time goes: an XLA profile of ``Policy.act`` ranked by model part.
 
-    python -m dem_jax.profiling [--config small|full] [--batch 1] [--per-step] [--calls 20] --out DIR
+    python -m dem_jax.bench.profiling [--config small|full] [--batch 1] [--per-step] [--calls 20] --out DIR
 
-Builds the benchmark policy of :mod:`dem_jax.bench` (same config, dtype and weights), warms it up, traces
+Builds the benchmark policy of :mod:`dem_jax.bench.latency` (same config, dtype and weights), warms it up, traces
 ``--calls`` synced calls with ``jax.profiler`` (a Perfetto/Chrome trace is written under ``DIR``), then
 attributes every device op event to the JAX source op that produced it: the event's HLO op name is looked
 up in the compiled module's metadata (``op_name``), and layer indices are folded (``stages_2/layers_*``,
@@ -131,7 +131,7 @@ def profile(config: str, batch: int, per_step: bool, calls: int, out: str, dtype
             depthwise: str = "taps", warmup: int = 20, depth: int = 6, fast_head: bool = True,
             packed: bool | int = False, downsample: str = "conv", fold: bool = False) -> dict:
     """Trace ``calls`` calls of the benchmark policy; returns the summary (see module docstring)."""
-    from dem_jax.bench import INSTRUCTION, bench_policy
+    from dem_jax.bench.latency import INSTRUCTION, bench_policy
     pol = bench_policy(config, per_step, dtype=dtype, depthwise=depthwise, fast_head=fast_head, packed=packed,
                        downsample=downsample, fold=fold)
     d = pol.config["data"]
@@ -182,7 +182,7 @@ def table(s: dict, top: int = 25) -> str:
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line, checked (a bad value or variant is a usage error, exit 2); ``variant_kw``: the
     parsed ``--variant``."""
-    ap = argparse.ArgumentParser(prog="python -m dem_jax.profiling", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m dem_jax.bench.profiling", description=__doc__.split("\n")[0])
     ap.add_argument("--config", choices=("auto", "small", "full"), default="auto")
     ap.add_argument("--batch", type=int_at_least(1), default=1)
     ap.add_argument("--per-step", action="store_true", help="language encoder inside the call")
@@ -192,10 +192,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     ap.add_argument("--variant", default="taps",
                     help="the bench variant, e.g. taps, taps+packed, pallas+packedsmall "
-                         "(see dem_jax.bench.parse_variant)")
+                         "(see dem_jax.bench.latency.parse_variant)")
     ap.add_argument("--out", required=True, help="trace + summary directory")
     a = ap.parse_args(argv)
-    from dem_jax.bench import parse_variant
+    from dem_jax.bench.latency import parse_variant
     try:
         a.variant_kw = parse_variant(a.variant)
     except ValueError as e:

@@ -1,7 +1,7 @@
 """Loader throughput benchmark (prints numbers; no assertions).
 
-    python -m dem_jax.data.bench --size 64 --workers 2
-    python -m dem_jax.data.bench --size 256 --workers 2 --episodes 16
+    python -m dem_jax.bench.data --size 64 --workers 2
+    python -m dem_jax.bench.data --size 256 --workers 2 --episodes 16
 
 Writes a synthetic dataset (two cameras, --episodes x --length frames at --size^2) to a temporary
 directory, then times ``DataLoader`` batches of --batch samples (H = --horizon) for --epochs
