@@ -10,7 +10,7 @@ Where a policy comes from (the same ``act`` for all three):
 * ``Policy.from_checkpoint(workdir_or_checkpoints_dir, step=None)``: a train.py run (params, norm stats and the
   config tree it saved);
 * ``Policy.create(config, rng, norm_stats=None)``: random init of any config tree (``configs/*.py``);
-* ``dem_jax.torch_io.load_dem(path)``: an official ``dem-v1`` file.
+* ``dem_jax.checkpoints.torch_io.load_dem(path)``: an official ``dem-v1`` file.
 
 :class:`InferenceOptions` (:mod:`dem_jax.inference.options`) holds the speed switches (compute dtype, ConvNeXt implementation, precomputed head
 constants, packed weights, language per step); their defaults are the measured winners (docs/performance.md).

@@ -1,4 +1,4 @@
-"""Tests of dem-v1 checkpoint import / export (dem_jax/torch_io.py) against the reference key layout."""
+"""Tests of dem-v1 checkpoint import / export (dem_jax/checkpoints/torch_io.py) against the reference key layout."""
 import math
 
 import jax
@@ -13,7 +13,7 @@ from dem_jax.heads import TokenTransformer, init_head, make_head  # noqa: E402
 from dem_jax.normalization import Normalizer, chain  # noqa: E402
 from _tiny import tiny_config  # noqa: E402
 from dem_jax.policy import InferenceOptions, Policy  # noqa: E402
-from dem_jax.torch_io import (head_from_state_dict, head_to_state_dict, load_dem, policy_from_checkpoint,  # noqa: E402
+from dem_jax.checkpoints.torch_io import (head_from_state_dict, head_to_state_dict, load_dem, policy_from_checkpoint,  # noqa: E402
                               read_dem, save_dem)
 
 TINY = dict(vis_dim=8, lang_dim=6, proprio_dim=5, action_dim=3, chunk=4, dim=16, depth=2, heads=2)
@@ -214,7 +214,7 @@ def test_official_file_with_local_dirs_and_an_unnamed_head_imports_as_it_is(tmp_
     pol = Policy.create(tiny_config(language="neobert", language_checkpoint=str(lm), head_dim=128, head_heads=2),
                         jax.random.key(1), options=F32)
     pol.params["head"] = jax.tree.map(lambda x: x + 0.05, pol.params["head"])
-    sd, _ = __import__("dem_jax.torch_io", fromlist=["x"]).policy_state_dict(pol)
+    sd, _ = __import__("dem_jax.checkpoints.torch_io", fromlist=["x"]).policy_state_dict(pol)
     dem = {"vision_encoder": "dinov3_convnext_base", "vision_model_name": str(vis_dir), "image_size": 32,
            "language_model": str(lm), "language_backend": "neobert", "head_size": "new100m", "proprio_dim": 5,
            "action_dim": 3, "chunk": 4, "ratio_r_eq_t": 0.5, "dispersive_weight": 0.25, "dispersive_tau": 0.5}

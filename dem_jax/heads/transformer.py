@@ -2,7 +2,7 @@
 
 Port of the reference ``MeanFlowTokenHead`` (dem/head/meanflow_head.py). The parameter tree maps
 one-to-one onto the reference state-dict names under ``head.``: a flax path ``a/b/kernel`` is the
-torch key ``a.b.weight`` transposed (see :mod:`dem_jax.torch_io`), e.g.
+torch key ``a.b.weight`` transposed (see :mod:`dem_jax.checkpoints.torch_io`), e.g.
 ``blocks/3/ada_block/attn/qkv/kernel [d, 3d]`` <-> ``head.blocks.3.ada_block.attn.qkv.weight [3d, d]``.
 
 Shapes: action chunk ``z [B, H, A]`` (normalised action units), times ``r, t [B]`` in [0, 1],
