@@ -33,8 +33,8 @@
 #   bg-eval 2    install the wheels, wait for the infer job, start eval in the background, wait for it
 #   bg-e2e       (after wheels 1 and wheels 2; carry .gpu: the real MiniLM) install the wheels, start the end-to-end
 #                run (dem.py:mid: demos of one mixed env -> ~10 min training, the evaluation's programs compiled
-#                beside it -> eval; E2E_ARGS: more train.py overrides; E2E_MIXED=0: the demos from 8 collector
-#                threads; E2E_PRECOMPILE=0: no compile beside the training)
+#                beside it -> eval; E2E_ARGS: more train.py overrides; E2E_MIXED=0: the demos from one env per
+#                task; E2E_PRECOMPILE=0: no compile beside the training)
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 # Budget: each refused start costs 90-180 s of the session's 30 min and a start ~1-6 min of held time; the
 # wheels + eval plan needs ~12 min after the start, so with less left run only the wheel-less step (infer).
