@@ -20,10 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 TOOLS = ["train.py", "evaluate.py", *(f"envs/{n}.py" for n in ("bench", "expert_eval", "view")),
          "dem_jax/data/collect.py",
-         "dem_jax/bench/__main__.py", "dem_jax/training/curves.py",
+         "dem_jax/bench/__main__.py", "dem_jax/serve/__main__.py", "dem_jax/training/curves.py",
          *(f"dem_jax/bench/{n}.py" for n in ("profiling", "training", "data", "evaluation")),
          *(f"benchmarks/{n}.py" for n in ("collect_record", "device_assets", "eval_split", "host_overhead",
-                                             "pack_wheels", "policy_call"))]
+                                             "pack_wheels", "policy_call", "serve_latency"))]
 # placeholders the docs use, and what stands in for them here
 PLACEHOLDERS = {"<run>": "runs/dem", "runs/<run>": "runs/dem", "<seed>": "0", "<T>": "OpenDrawer",
                 "DIR": "/tmp/out", "PATH": "/tmp/out.json", "N": "2"}
@@ -165,6 +165,8 @@ def test_documented_command_parses(argv, monkeypatch, capsys):
     ["-m", "dem_jax.bench.profiling", "--variant", "taps+pakced", "--out", "x"],
     ["-m", "dem_jax.bench.profiling"],  # --out is required
     ["-m", "dem_jax.bench", "latency", "--variants", "taps,nope"],
+    ["-m", "dem_jax.serve", "--checkpoint", "runs/dem", "--max-batch", "0"],
+    ["-m", "dem_jax.serve", "--random-init", "dem.py:tiny", "--step", "3"],
 ])
 def test_a_stale_command_fails(argv, monkeypatch, capsys):
     with pytest.raises(SystemExit) as e:
