@@ -35,6 +35,7 @@
 #                run (dem.py:mid: demos of one mixed env -> ~10 min training, the evaluation's programs compiled
 #                beside it -> eval; E2E_ARGS: more train.py overrides; E2E_MIXED=0: the demos from one env per
 #                task; E2E_PRECOMPILE=0: no compile beside the training)
+#   serve        (after wheels 1, wheels 2 + .whl/s1's openpi-client; carry .gpu) serve_latency.py on the GPU
 #   poll NAME    wait until ~570 s into the call for background job NAME (infer | eval | e2e), copy its outputs
 # Budget: each refused start costs 90-180 s of the session's 30 min and a start ~1-6 min of held time; the
 # wheels + eval plan needs ~12 min after the start, so with less left run only the wheel-less step (infer).
@@ -148,6 +149,15 @@ PY
     bash benchmarks/gpu_run.sh install
     copy_repo && bg e2e e2e; poll e2e $((${DEADLINE:-570} - SECONDS)) ;;
   poll) poll "$group" $((${DEADLINE:-570} - SECONDS)) ;;
+  serve)  # (after wheels 1 and wheels 2, the openpi-client wheel copied to /root/whl; carry .gpu: the real MiniLM)
+    # benchmarks/serve_latency.py: openpi's WebsocketClientPolicy against python -m dem_jax.serve on this GPU, beside
+    # the bare Policy.act, batch 1 (SERVE_CONFIG, dem.py:mid: ConvNeXt-T + small head at 128^2, random weights)
+    bash benchmarks/gpu_run.sh install || exit 1
+    python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site /root/whl/openpi_client-*.whl
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$OUT/log.txt"
+    # two processes (the client's Policy.act and the server) share the card: no preallocation of 75 % each
+    XLA_PYTHON_CLIENT_PREALLOCATE=false run timeout 420 python benchmarks/serve_latency.py \
+      --random-init "${SERVE_CONFIG:-dem.py:mid}" --iters "${SERVE_ITERS:-300}" --warmup 30 --json "$OUT/serve_latency.json" ;;
   install|demos)
     if [ -e /root/whl/site.tar.xz.part00 ]; then  # pack_wheels.py's layout: one xz tar of site-packages
       n=$(ls /root/whl/site.tar.xz.part* | wc -l); say "unpacking $n wheel part(s)"
