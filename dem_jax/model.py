@@ -159,11 +159,11 @@ class DEMModel:
         return labels
 
     # ------------------------------------------------------------------ language
-    def encode_instructions(self, texts: Sequence[str], params: dict | None = None) -> dict:
-        """Instructions -> ``lang`` (see the module docstring): token ids for an in-step tower, else the frozen
-        encoder's tokens (cached per string; a fine-tuned tower's ``params["language"]`` when given)."""
+    def encode_instructions(self, texts: Sequence[str], ids: bool | None = None) -> dict:
+        """Instructions -> ``lang`` (see the module docstring): token ids (padded to ``max_tokens``) for an in-step
+        tower (``ids``, default :attr:`language_in_step`), else the frozen encoder's tokens (cached per string)."""
         texts = list(texts)
-        if self.language_in_step:
+        if self.language_in_step if ids is None else ids:
             ids, mask = self.language.tokenize(texts)
             pad = self.language.max_tokens - ids.shape[1]
             return {"ids": jnp.pad(jnp.asarray(ids, jnp.int32), ((0, 0), (0, pad))),

@@ -215,15 +215,8 @@ class Policy:
         if key not in self._tok_cache:  # device arrays per instruction batch (no host work per call)
             if len(self._tok_cache) > 256:
                 self._tok_cache.clear()
-            if self.options.language_per_step or self.model.language_in_step and "language" in self.params:
-                ids, mask = self.language.tokenize(texts)
-                pad = self.language.max_tokens - ids.shape[1]
-                lang = {"ids": jnp.pad(jnp.asarray(ids, jnp.int32), ((0, 0), (0, pad))),
-                        "mask": jnp.pad(jnp.asarray(mask, bool), ((0, 0), (0, pad)))}
-            else:
-                tokens, mask = self.language.encode(texts)
-                lang = {"tokens": tokens, "mask": mask}
-            self._tok_cache[key] = lang
+            ids = self.options.language_per_step or self.model.language_in_step and "language" in self.params
+            self._tok_cache[key] = self.model.encode_instructions(texts, ids=ids)
         return self._broadcast(dict(self._tok_cache[key]), batch)
 
     @staticmethod

@@ -41,6 +41,13 @@ DEM_FIELDS = ("vision_encoder", "vision_model_name", "vision_feature_stage", "vi
               "language_pretrained", "freeze_language", "max_language_tokens", "head_size", "proprio_dim",
               "action_dim", "chunk", "ratio_r_eq_t", "dispersive_weight", "dispersive_tau")
 CONVNEXT_INNER = "vision.model.model."  # transformers >= 5: DINOv3ConvNextModel keeps its stages under .model
+#: DEMConfig fields that are one config field each: (DEMConfig key, section, our key, type)
+PLAIN = (("image_size", "data", "image_size", int), ("num_cameras", "data", "num_cameras", int),
+         ("proprio_dim", "data", "state_dim", int), ("action_dim", "data", "action_dim", int),
+         ("chunk", "data", "chunk", int), ("max_language_tokens", "model", "max_language_tokens", int),
+         ("freeze_vision", "model", "freeze_vision", bool), ("freeze_language", "model", "freeze_language", bool),
+         ("ratio_r_eq_t", "model", "ratio_r_eq_t", float), ("dispersive_weight", "model", "dispersive_weight", float),
+         ("dispersive_tau", "model", "dispersive_tau", float))
 
 
 def _torch():
@@ -130,7 +137,7 @@ def _vision_name(enc: str, model_name) -> str:
 def config_from_dem(dem: Mapping, state_dict: Mapping | None = None, omitted=()) -> dict:
     """A :mod:`dem_jax.config` tree (plain dict) for a dem-v1 ``config`` (DEMConfig dict) and its state dict."""
     c = config_lib.to_dict(config_lib.base_config())
-    m, d = c["model"], c["data"]
+    m = c["model"]
     dem = {**{"vision_encoder": "dinov3_convnext_base", "vision_feature_stage": "stage3", "image_size": 256,
               "num_cameras": 2, "language_model": "chandar-lab/NeoBERT", "language_backend": "neobert",
               "freeze_vision": False, "freeze_language": True, "max_language_tokens": 32, "head_size": "new100m",
@@ -139,7 +146,7 @@ def config_from_dem(dem: Mapping, state_dict: Mapping | None = None, omitted=())
     stage = {"stage3": 3, "final": "final"}.get(dem["vision_feature_stage"])
     if stage is None:
         raise CheckpointError(f"vision_feature_stage must be 'stage3' or 'final', got {dem['vision_feature_stage']!r}")
-    m["vision_out_stage"], m["freeze_vision"] = stage, bool(dem["freeze_vision"])
+    m["vision_out_stage"] = stage
     if "vision." in omitted and _local_dir(dem.get("vision_model_name")):
         m["vision_checkpoint"] = str(dem["vision_model_name"])
     backend, lm = dem["language_backend"], dem["language_model"]
@@ -148,8 +155,9 @@ def config_from_dem(dem: Mapping, state_dict: Mapping | None = None, omitted=())
     m["language"] = "neobert" if backend == "neobert" else "bert"
     if lm and (backend == "hf" or _local_dir(lm) or lm != "chandar-lab/NeoBERT"):
         m["language_checkpoint"] = str(lm)
-    m["freeze_language"] = bool(dem["freeze_language"])
-    m["max_language_tokens"] = int(dem["max_language_tokens"])
+    for key, sec, ours, typ in PLAIN:
+        if key in dem:
+            c[sec][ours] = typ(dem[key])
     m["head_size"] = dem["head_size"]
     if state_dict is not None:
         dims = head_dims_from_state_dict(state_dict, dem["head_size"])
@@ -158,33 +166,22 @@ def config_from_dem(dem: Mapping, state_dict: Mapping | None = None, omitted=())
         if dem["head_size"] not in SIZES or SIZES[dem["head_size"]] != dims:
             m["head_size"] = "custom"
             m["head_dim"], m["head_depth"], m["head_heads"] = dims
-    for k in ("ratio_r_eq_t", "dispersive_weight", "dispersive_tau"):
-        if k in dem:
-            m[k] = float(dem[k])
     m["head"], m["num_sample_steps"] = "meanflow", 1
-    d["image_size"], d["num_cameras"] = int(dem["image_size"]), int(dem["num_cameras"])
-    d["state_dim"], d["action_dim"], d["chunk"] = int(dem["proprio_dim"]), int(dem["action_dim"]), int(dem["chunk"])
     return c
 
 
 def dem_config(config) -> dict:
     """The DEMConfig dict of a config tree (what :func:`save_dem` writes; the reference reads it strictly)."""
     c = config_lib.complete(config)
-    m, d = c["model"], c["data"]
-    vision = {"dinov3_convnext_base": "dinov3_convnext_base", "dinov3_vit_base": "dinov3_vit_base"}.get(m["vision"],
-                                                                                                      m["vision"])
+    m = c["model"]
     lang = m["language"]
-    return {"vision_encoder": vision, "vision_model_name": m["vision_checkpoint"] or None,
+    return {"vision_encoder": m["vision"], "vision_model_name": m["vision_checkpoint"] or None,
             "vision_feature_stage": "final" if m["vision_out_stage"] == "final" else "stage3",
-            "vision_pretrained": bool(m["vision_checkpoint"]), "freeze_vision": bool(m["freeze_vision"]),
-            "image_size": int(d["image_size"]), "num_cameras": int(d["num_cameras"]),
+            "vision_pretrained": bool(m["vision_checkpoint"]),
             "language_model": m["language_checkpoint"] or ("chandar-lab/NeoBERT" if lang == "neobert" else lang),
             "language_backend": "neobert" if lang == "neobert" else "hf",
-            "language_pretrained": m["language_checkpoint"] != "random", "freeze_language": bool(m["freeze_language"]),
-            "max_language_tokens": int(m["max_language_tokens"]), "head_size": m["head_size"],
-            "proprio_dim": int(d["state_dim"]), "action_dim": int(d["action_dim"]), "chunk": int(d["chunk"]),
-            "ratio_r_eq_t": float(m["ratio_r_eq_t"]), "dispersive_weight": float(m["dispersive_weight"]),
-            "dispersive_tau": float(m["dispersive_tau"])} | (
+            "language_pretrained": m["language_checkpoint"] != "random", "head_size": m["head_size"],
+            **{key: typ(c[sec][ours]) for key, sec, ours, typ in PLAIN}} | (
         # a head of no preset size: its dims too (the reference's DEM.load ignores keys it does not know)
         {"head_dim": int(m["head_dim"]), "head_depth": int(m["head_depth"]), "head_heads": int(m["head_heads"])}
         if m["head_size"] == "custom" else {})
