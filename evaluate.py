@@ -6,10 +6,10 @@
     python evaluate.py --random-init dem.py:synthetic --set model.language_checkpoint=random   # timing only
 
 Every task's episodes run as batched rollouts of compiled programs (physics, both cameras, the policy; with
-several tasks, one env of all of them compiled once, unless --program-per-task); instructions are held-out
-evaluation paraphrases; layouts come from the evaluation seed range (disjoint from the demonstrations').
-Writes ``results.json`` / ``results.md`` and MP4s of the first ``--videos`` episodes per task into ``--out``,
-and each task's results as soon as it is done into
+several tasks, one after another through one env of all of them, compiled once: the one execution mode,
+docs/evaluation.md "Execution mode"); instructions are held-out evaluation paraphrases; layouts come from the
+evaluation seed range (disjoint from the demonstrations'). Writes ``results.json`` / ``results.md`` and MP4s of
+the first ``--videos`` episodes per task into ``--out``, and each task's results as soon as it is done into
 ``<out>/tasks/<Task>.json``: a re-run into the same ``--out`` with the same policy (params hash) and settings
 keeps those tasks and evaluates only the rest (``--overwrite`` re-runs all). See docs/evaluation.md.
 """
@@ -40,15 +40,6 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="config override for --random-init (repeatable), e.g. model.language_checkpoint=random")
     p.add_argument("--step", type=int_at_least(0), default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--tasks", default="all", help="'all' (implemented tasks) or comma-separated names")
-    p.add_argument("--program-per-task", action="store_true",
-                   help="an env and compiled programs per task (default with several tasks: one env of all of "
-                        "them, compiled once, each task's worlds reset on it)")
-    p.add_argument("--compile-workers", type=int_at_least(1), default=1,
-                   help="with --program-per-task, XLA compiles run at once (> 1: the next tasks' programs are "
-                        "lowered and compiled in threads while earlier tasks roll out; same results)")
-    p.add_argument("--one-program", action="store_true",
-                   help="every task in one mixed batch and one compiled program (--num-envs worlds per task; "
-                        "one compile instead of one per task; the per-task runs' layouts and instructions)")
     p.add_argument("--compute-dtype", choices=("bfloat16", "float32"), default=None,
                    help="vision + head (+ fine-tuned language) compute dtype of --checkpoint / --random-init, "
                         "their weights cast to it once (default: the config's model.vision_dtype / "
@@ -71,9 +62,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-time-policy", action="store_true", help="skip in-loop policy latency callbacks")
     p.add_argument("--out", default=None, help="output dir (default: <checkpoint>/eval or runs/eval_<policy>)")
     p.add_argument("--compile-only", action="store_true",
-                   help="compile the programs of this evaluation into the persistent compilation cache "
-                        "(DEM_JAX_CACHE) and exit without rolling out: a later run with the same options loads "
-                        "them (e.g. started beside the training run, from its first checkpoint)")
+                   help="compile the programs of this evaluation (with several tasks: the first task's, which "
+                        "all of them share) into the persistent compilation cache (DEM_JAX_CACHE) and exit "
+                        "without rolling out: a later run with the same options loads them (e.g. started beside "
+                        "the training run, from its first checkpoint)")
     p.add_argument("--overwrite", action="store_true",
                    help="re-run every task, also those whose results <out>/tasks/<Task>.json has from a run with "
                         "the same policy and settings (default: keep them)")
@@ -137,13 +129,11 @@ def main(argv=None) -> int:
                 "compute_dtype": args.compute_dtype, "episodes": args.episodes, "num_envs": args.num_envs,
                 "resolution": args.resolution, "replan": args.replan, "max_steps": args.max_steps,
                 "seed": args.seed, "seed_offset": seed_offset, "videos": args.videos,
-                "time_policy": not args.no_time_policy, "one_program": args.one_program,
-                "program_tasks": names if args.one_program else None, "kitchen": kitchen_fingerprint()}
+                "time_policy": not args.no_time_policy, "kitchen": kitchen_fingerprint()}
     common = dict(tasks=names, episodes=args.episodes, num_envs=args.num_envs, resolution=args.resolution,
                   replan=args.replan, max_steps=args.max_steps, seed=args.seed, seed_offset=seed_offset,
                   video_dir=out / "videos" if args.videos else None, video_episodes=args.videos,
-                  time_policy=not args.no_time_policy, compile_workers=args.compile_workers,
-                  one_program=args.one_program, shared_programs=not args.program_per_task, progress=True)
+                  time_policy=not args.no_time_policy, progress=True)
 
     def run(**more) -> dict:
         try:
@@ -159,9 +149,6 @@ def main(argv=None) -> int:
         done, skipped = load_done(out, names, settings)
         for task, why in skipped.items():
             print(f"[eval] {task}: not reusing {task_file(out, task)}: {why}")
-        if args.one_program and done and len(done) < len(names):  # one program's results depend on its tasks
-            print(f"[eval] --one-program: {sorted(done)} run again with the other tasks in one program")
-            done = {}
         for task in done:
             print(f"[eval] {task}: kept from {task_file(out, task)} (same policy and settings; --overwrite "
                   "re-runs it)")

@@ -19,10 +19,10 @@
 #   record    (after the wheels) benchmarks/collect_record.py: 8 tasks x 128 worlds of recording on the host's
 #             CPU alone: a pool of one thread per core (run J's best), with preset veryfast and ultrafast
 #   eval      closed-loop evaluation of /root/ck (else of a random-init full-size DEM), x 100 episodes, 2 x 256^2
-#             cameras: OpenDrawer alone (EVAL_ALONE=0: skipped), then all tasks with shared programs (run H: 9.1
-#             min; EVAL_PER_TASK=1: a program per task, EVAL_WORKERS compiles at once; EVAL_ONE_PROGRAM=1: the
-#             tasks in one program; DEM_JAX_MJX_IMPL=warp: Warp physics), EVAL_TIMEOUT s (in the background
-#             1500: the job outlives its call, polls fetch eval_tasks.tgz), then the 8-step cold / warm pair
+#             cameras: OpenDrawer alone (EVAL_ALONE=0: skipped), then all tasks with shared programs, the one
+#             execution mode (run H: 9.1 min; DEM_JAX_MJX_IMPL=warp: Warp physics), EVAL_TIMEOUT s (in the
+#             background 1500: the job outlives its call, polls fetch eval_tasks.tgz), then the 8-step cold / warm
+#             pair
 #   sim       envs.bench: 1024 worlds with cameras at 256^2 and 4096 worlds physics-only, JAX then Warp impl
 #             (SIM_TIMEOUT: seconds per run, 250)
 # Results land in $OUT (<= 8 files come back); log.txt holds everything printed.
@@ -113,7 +113,7 @@ PY
   bg-eval)
     bash benchmarks/gpu_run.sh install; [ -d /root/work/infer ] && poll infer 360
     copy_repo && EVAL_TIMEOUT=${EVAL_TIMEOUT:-1500} bg eval eval; poll eval $((${DEADLINE:-570} - SECONDS)) ;;
-  e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> one-program evaluation
+  e2e)  # dem.py:mid: demos of every task (8 collectors, 128^2) -> 10 min of training -> evaluation (shared programs)
     # Sized for one session's 30 min (run J: 14 tasks x 50 demos of 64 worlds took 10.7 min on a fresh machine, so
     # 18 x 50 + 11.5 min of training + a cold evaluation compile would not fit): E2E_DEMOS demos per task from
     # E2E_WORLDS worlds (30 / 40), E2E_EPISODES evaluation episodes per task (50).
@@ -135,15 +135,12 @@ PY
     rm -f /root/work/e2e_trained
     [ "${E2E_PRECOMPILE:-1}" = 1 ] && (until ck || [ -e /root/work/e2e_trained ]; do sleep 10; done
       if ck; then say "compiling the evaluation beside the training"
-        XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 900 $e --one-program --compile-only > "$OUT/precompile.log" 2>&1
+        XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 900 $e --compile-only > "$OUT/precompile.log" 2>&1
         say "precompile exit $?"; fi) &
     run $t --config.data.collect.mixed=$m || ck || run $t
     touch /root/work/e2e_trained; wait  # the precompile, if it still runs
     cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl"; cp /root/mid/curves.png "$OUT/mid_curves.png" 2>/dev/null
-    # --one-program has not yet finished on a GPU (run E, before the split loop): if it fails (not by its time
-    # limit), the shared programs (run H's form) evaluate instead
-    run timeout 900 $e --one-program; rc=$?
-    [ $rc != 0 ] && [ $rc != 124 ] && [ $rc != 137 ] && run timeout 900 $e
+    run timeout 900 $e  # the tasks share one env and its programs (run H's form), loaded from the precompile
     cp /root/mid/eval/results.json /root/mid/eval/results.md "$OUT"/ ;;
   bg-e2e)
     bash benchmarks/gpu_run.sh install
@@ -189,17 +186,9 @@ tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filt
       run timeout 420 python evaluate.py ${args/--tasks all/--tasks OpenDrawer}
       cp /root/ev/results.json "$OUT/eval_one_results.json" 2>/dev/null
     fi
-    # The tasks share one env and its programs (one compile for all; EVAL_PER_TASK=1: a program per task,
-    # EVAL_WORKERS compiles at once; if the shared form fails, not by timeout, the per-task form runs);
-    # EVAL_ONE_PROGRAM=1: all tasks in one program of 1600 worlds (more worlds per program: the throughput lever)
-    more=""
-    [ -n "$EVAL_PER_TASK" ] && more="--program-per-task --compile-workers ${EVAL_WORKERS:-1}"
-    [ -n "$EVAL_ONE_PROGRAM" ] && more="--one-program --out /root/ev_one_program"
-    end=$((SECONDS + ${EVAL_TIMEOUT:-$((580 - SECONDS))}))  # both tries share this limit
-    run timeout $((end - SECONDS)) python evaluate.py $args $more; rc=$?
-    [ -z "$more" ] && [ $rc != 0 ] && [ $rc != 124 ] && [ $rc != 137 ] && \
-      run timeout $((end - SECONDS)) python evaluate.py $args --program-per-task
-    cp /root/ev${EVAL_ONE_PROGRAM:+_one_program}/results.json "$OUT/eval_tasks_results.json" 2>/dev/null
+    # The tasks share one env and its programs (one compile for all: the one execution mode, docs/evaluation.md)
+    run timeout ${EVAL_TIMEOUT:-$((580 - SECONDS))} python evaluate.py $args
+    cp /root/ev/results.json "$OUT/eval_tasks_results.json" 2>/dev/null
     rm -rf /root/xla_split  # empty at the cold run (a re-run of this step would find it filled)
     for k in cold warm; do
       DEM_JAX_CACHE=/root/xla_split run timeout 300 python evaluate.py ${args/--tasks all/--tasks OpenDrawer} \

@@ -123,8 +123,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.eval.evaluator = "dem_jax.evaluation.hook:make_training_evaluator"  # "module:factory" ("" = none)
     c.eval.every = 0                # evaluate every N steps (0 = never)
     c.eval.episodes_per_task = 10   # closed-loop episodes per task
-    c.eval.num_worlds = 16          # parallel MJX worlds during evaluation (per task with one_program)
-    c.eval.one_program = False      # all tasks in one mixed batch: one compile instead of one per task
+    c.eval.num_worlds = 16          # parallel MJX worlds per batch (the tasks run one after another in one env)
     c.eval.compute_dtype = ""       # "" = model.vision_dtype / head_dtype; "bfloat16": both, weights cast once
     return c
 

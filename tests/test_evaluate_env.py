@@ -45,23 +45,21 @@ def test_expert_matches_the_suite_on_the_same_seeds_and_random_fails():
 
 
 @pytest.mark.slow
-def test_compiles_in_threads_and_shared_programs_give_the_same_results():
-    """compile_workers > 1 (a program per task): XLA compiles in threads; shared programs (one env of both
-    tasks, compiled once): the same episodes and outcomes as a program per task, compiled one after another."""
-    kw = dict(tasks=[TASK, "TurnOnMicrowave"], episodes=3, num_envs=3, resolution=32, max_steps=30,
-              time_policy=False, log=None)
-    serial = evaluate("expert", shared_programs=False, **kw)
-    threaded = evaluate("expert", compile_workers=2, shared_programs=False, **kw)
-    shared = evaluate("expert", **kw)
-    assert shared["config"]["shared_programs"] and not serial["config"]["shared_programs"]
-    for task in kw["tasks"]:
-        a = serial["tasks"][task]
-        for b in (threaded["tasks"][task], shared["tasks"][task]):
-            for key in ("episode_seeds", "episode_success", "episode_length", "instructions", "episode_slot"):
-                assert a[key] == b[key], (task, key)
-        assert threaded["tasks"][task]["compile_s"] > 0
+def test_shared_programs_give_each_tasks_own_env_results():
+    """Several tasks through one env of both, compiled once: the same episodes and outcomes as each task evaluated
+    alone through its own env (the per-task programs of before, each compiled on its own)."""
+    tasks = [TASK, "TurnOnMicrowave"]
+    kw = dict(episodes=3, num_envs=3, resolution=32, max_steps=30, time_policy=False, log=None)
+    alone = {task: evaluate("expert", tasks=[task], **kw) for task in tasks}
+    shared = evaluate("expert", tasks=tasks, **kw)
+    assert shared["config"]["shared_programs"] and not alone[TASK]["config"]["shared_programs"]
+    assert list(shared["tasks"]) == tasks
+    for task in tasks:
+        a, b = alone[task]["tasks"][task], shared["tasks"][task]
+        for key in ("episode_seeds", "episode_success", "episode_length", "instructions", "episode_slot"):
+            assert a[key] == b[key], (task, key)
+        assert a["compile_s"] > 0
     assert shared["tasks"][TASK]["compile_s"] > 0 and shared["tasks"]["TurnOnMicrowave"]["compile_s"] == 0
-    assert any(serial["tasks"]["TurnOnMicrowave"]["episode_success"])  # the short task succeeds within 30 steps
-    assert not all(serial["tasks"][TASK]["episode_success"])  # the drawer takes ~40 steps: 30 is too short
-    with pytest.raises(ValueError, match="compile_workers"):
-        evaluate("zero", tasks=[TASK], compile_workers=0)
+    micro, drawer = (alone[t]["tasks"][t] for t in ("TurnOnMicrowave", TASK))
+    assert any(micro["episode_success"])  # the short task succeeds within 30 steps
+    assert not all(drawer["episode_success"])  # the drawer takes ~40 steps: 30 is too short

@@ -26,7 +26,7 @@ def _entry(task, length=2.0):
 
 
 def test_load_done_matches_settings_exactly(tmp_path):
-    settings = {"policy": "zero", "seed": 0, "program_tasks": None}
+    settings = {"policy": "zero", "seed": 0, "max_steps": None}
     save_task(tmp_path, "OpenDrawer", _entry("OpenDrawer"), settings)
     save_task(tmp_path, "TurnOnSinkFaucet", _entry("TurnOnSinkFaucet"), {**settings, "seed": 1})
     task_file(tmp_path, "NavigateKitchen").write_text("{not json")
@@ -70,15 +70,8 @@ def test_cli_passes_saved_tasks_and_saves_new_ones(tmp_path, monkeypatch, capsys
     assert "OpenDrawer: not reusing" in capsys.readouterr().out
     assert cli.main(_args(tmp_path, "--seed", "3", "--overwrite")) == 0 and calls[-1] == []
     assert cli.main(_args(tmp_path, "--seed", "3")) == 0 and calls[-1] == TASKS
-    # one program evaluates its tasks together: a subset of them saved is run again with the rest
-    assert cli.main(_args(tmp_path, "--one-program")) == 0 and calls[-1] == []
-    assert cli.main(_args(tmp_path, "--one-program")) == 0 and calls[-1] == TASKS
-    task_file(tmp_path, TASKS[0]).unlink()
-    capsys.readouterr()
-    assert cli.main(_args(tmp_path, "--one-program")) == 0 and calls[-1] == []
-    assert "--one-program: ['TurnOnSinkFaucet'] run again with the other tasks" in capsys.readouterr().out
     # results from another kitchen model are not reused, and the report names the kitchen it ran on
-    assert cli.main(_args(tmp_path)) == 0 and calls[-1] == []   # the files hold the one-program results
+    assert cli.main(_args(tmp_path)) == 0 and calls[-1] == []   # the files hold the --seed 3 results
     assert cli.main(_args(tmp_path)) == 0 and calls[-1] == TASKS
     assert json.loads(task_file(tmp_path, TASKS[0]).read_text())["settings"]["kitchen"] == runner.kitchen_fingerprint()
     monkeypatch.setattr(runner, "kitchen_fingerprint", lambda: "0123456789ab")

@@ -44,18 +44,18 @@ class Evaluator:
       tasks, episodes, num_envs, resolution, replan, max_steps, seed, seed_offset: as for ``evaluate``;
         the same seed gives the same layouts, instructions and noise at every call (comparable numbers).
       video_dir / video_episodes: per call, videos go to ``video_dir/step_<step>/``.
-      one_program: all tasks in one mixed batch and one compiled program (``evaluate(one_program=True)``).
+      time_policy, log: as for ``evaluate``.
     """
 
     def __init__(self, policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episodes: int = 10,
                  num_envs: int = 16, resolution: int = 64, replan: int | None = None,
                  max_steps: int | None = None, seed: int = 0, seed_offset: int = EVAL_SEED_OFFSET,
                  video_dir: str | Path | None = None, video_episodes: int = 0, time_policy: bool = True,
-                 log=None, one_program: bool = False):
+                 log=None):
         self.policy = policy
         self.kwargs = dict(tasks=tasks, episodes=episodes, num_envs=num_envs, resolution=resolution,
                            replan=replan, max_steps=max_steps, seed=seed, seed_offset=seed_offset,
-                           time_policy=time_policy, log=log, one_program=one_program)
+                           time_policy=time_policy, log=log)
         self.video_dir, self.video_episodes = video_dir, video_episodes
         self.cache = EvalCache()
         self.history: list[tuple[int | None, dict]] = []
@@ -76,7 +76,7 @@ class Evaluator:
 
     @property
     def num_compiled(self) -> int:
-        """Compiled rollout programs held (one per task x shape)."""
+        """Compiled rollout programs held (one per env x shape: with several tasks, their shared env's)."""
         return sum(r._compiled is not None for r in self.cache.rollouts.values())
 
 
@@ -86,8 +86,8 @@ def make_training_evaluator(eval_config, config=None, norm_stats=None, task_name
     ``eval_config`` keys: ``episodes_per_task``, ``num_worlds``, optional ``tasks`` (default: the run's
     ``data.tasks``, else every implemented task), ``resolution`` (default ``data.image_size``),
     ``max_steps``, ``replan`` (default ``model.replan_every``), ``seed``, ``video_dir``, ``video_episodes``,
-    ``one_program`` (all tasks in one compiled program), ``compute_dtype`` (vision + head compute dtype of the
-    evaluation; "" / absent: the model's).
+    ``compute_dtype`` (vision + head compute dtype of the evaluation; "" / absent: the model's). Other keys (e.g.
+    ``one_program`` in configs saved before it was removed) are ignored.
     """
     if config is None or norm_stats is None:
         raise ValueError("make_training_evaluator needs the full training config and the model's norm_stats "
@@ -109,5 +109,4 @@ def make_training_evaluator(eval_config, config=None, norm_stats=None, task_name
                      num_envs=int(ev.get("num_worlds", 16)),
                      resolution=int(ev.get("resolution") or cfg.get("data", {}).get("image_size", 64)),
                      replan=ev.get("replan"), max_steps=ev.get("max_steps"), seed=int(ev.get("seed", 0)),
-                     video_dir=ev.get("video_dir"), video_episodes=int(ev.get("video_episodes", 0)),
-                     one_program=bool(ev.get("one_program", False)))
+                     video_dir=ev.get("video_dir"), video_episodes=int(ev.get("video_episodes", 0)))

@@ -1,16 +1,14 @@
-"""One compiled policy call shared by the rollouts of every task (for ``PolicyFn.obs_only`` policies).
+"""One compiled policy call shared by every rollout of the same shapes (for ``PolicyFn.obs_only`` policies).
 
-A per-task rollout program that contains the policy compiles the policy again for every task, although its
-inputs have the same shapes in every task: ``obs`` (images uint8 [N, 2, S, S, 3], state [N, 16]), the
-instruction tokens [N, L, D] and the key. :class:`PolicyPrograms` lowers and compiles
+A rollout program that contains the policy compiles the policy again for every env (a single task's, the shared
+env of several tasks), although its inputs have the same shapes in each: ``obs`` (images uint8 [N, 2, S, S, 3],
+state [N, 16]), the instruction tokens [N, L, D] and the key. :class:`PolicyPrograms` lowers and compiles
 ``act(params, obs, lang, key) -> actions [N, H, 12]`` once per (policy, argument shapes) and hands the same
 executable to every :class:`dem_jax.evaluation.rollout.Rollout` that shares it (``EvalCache`` keeps one for
-its rollouts). Thread-safe: concurrent compiles of tasks (``evaluate(compile_workers=W)``) wait for one
-policy compile instead of each running its own.
+its rollouts).
 """
 from __future__ import annotations
 
-import threading
 import time
 from typing import Any
 
@@ -38,7 +36,6 @@ class PolicyPrograms:
 
     def __init__(self, keep: int = 4):
         self.keep = keep
-        self._lock = threading.Lock()
         self._entries: dict[tuple, dict] = {}  # key -> {"act", "lowered", "compiled", "out"}
 
     def _entry(self, policy: PolicyFn, params, obs, lang, key) -> dict:
@@ -57,16 +54,14 @@ class PolicyPrograms:
 
     def lower(self, policy: PolicyFn, params, obs, lang, key) -> Any:
         """Lower the call for these arguments once; returns its output's ShapeDtypeStruct (actions [N, H, A])."""
-        with self._lock:
-            return self._entry(policy, params, obs, lang, key)["out"]
+        return self._entry(policy, params, obs, lang, key)["out"]
 
     def compile(self, policy: PolicyFn, params, obs, lang, key) -> tuple[Any, float]:
         """The compiled call for these arguments and the seconds this call spent compiling (0 once compiled)."""
-        with self._lock:
-            e = self._entry(policy, params, obs, lang, key)
-            if e["compiled"] is not None:
-                return e["compiled"], 0.0
-            t0 = time.perf_counter()
-            e["compiled"] = e["lowered"].compile()
-            e["lowered"] = None
-            return e["compiled"], time.perf_counter() - t0
+        e = self._entry(policy, params, obs, lang, key)
+        if e["compiled"] is not None:
+            return e["compiled"], 0.0
+        t0 = time.perf_counter()
+        e["compiled"] = e["lowered"].compile()
+        e["lowered"] = None
+        return e["compiled"], time.perf_counter() - t0

@@ -9,10 +9,11 @@ stepping (the batch shape is fixed) but their outcome is frozen at their first `
 is done the remaining chunks are skipped with ``lax.cond``.
 
 Obs-only policies (``PolicyFn.obs_only``, the DEM policies) are split: the policy call is one program shared
-by every task's rollout (``policy_program.PolicyPrograms``: the vision tower and head are compiled once per
-evaluation, not once per task), each task compiles only its chunk program (``replan`` control steps), and the
-host runs the chunks, one policy call and one chunk program each, with the same key chain and stopping rule.
-Privileged policies (expert, random, zero) read the env state, so their call stays inside the single program.
+by every rollout of the same shapes (``policy_program.PolicyPrograms``: the vision tower and head are compiled
+once per evaluation), the rollout compiles only its chunk program (``replan`` control steps; one for all tasks
+of the evaluation's shared env), and the host runs the chunks, one policy call and one chunk program each, with
+the same key chain and stopping rule. Privileged policies (expert, random, zero) read the env state, so their call
+stays inside the single program.
 
 Rendering: image-reading policies get frames rendered on the last step of each chunk (the only frames
 they see); with ``video_worlds > 0`` every step is rendered and the first ``video_worlds`` worlds' frames
@@ -206,8 +207,8 @@ class Rollout:
         return self._compiled is not None
 
     def lower(self, params, state0, lang, rng) -> None:
-        """Trace and lower for these argument shapes (Python work; call it on the main thread). A later
-        :meth:`compile` then only runs the XLA compiler, which may happen on another thread."""
+        """Trace and lower for these argument shapes (once; Python work). A later :meth:`compile` then only runs
+        the XLA compiler (``benchmarks/eval_split.py`` times the two apart)."""
         if self._compiled is not None or self._lowered is not None:
             return
         if self.split:  # the shared policy call (lowered once for all rollouts), then this task's chunk program

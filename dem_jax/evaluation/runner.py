@@ -1,25 +1,21 @@
 """``evaluate(policy, tasks, episodes, ...) -> results``: every task's episodes as compiled batched rollouts.
 
-Per task: ``N = min(num_envs, episodes)`` worlds are built once (``envs.make``, layout seeds from the
-evaluation range of :mod:`dem_jax.evaluation.seeds`), and ``ceil(episodes / N)`` batches run through one
-compiled :class:`~dem_jax.evaluation.rollout.Rollout` (only the first ``episodes`` worlds count). Each
+``N = min(num_envs, episodes)`` worlds are built once (``envs.make``, layout seeds from the evaluation range of
+:mod:`dem_jax.evaluation.seeds`), and each task runs ``ceil(episodes / N)`` batches through one compiled
+:class:`~dem_jax.evaluation.rollout.Rollout` (only the first ``episodes`` worlds count). Each
 world's instruction is a held-out *evaluation* paraphrase (``envs/paraphrases.py``, split ``"eval"``) with
 the slot of the env's templated instruction filled in; language tokens are computed once per batch before
 the rollout. Envs and compiled rollouts live in an :class:`EvalCache`, so repeated evaluations (training
 hook) compile nothing new and keep memory flat.
 
-``one_program=True`` runs every task in ONE mixed batch instead (``envs.make(list_of_tasks)``: the
-kitchen model is shared, each world runs its own task's init / success / horizon): ``N`` worlds per task,
-``T x N`` in all, world ``w`` doing task ``w mod T``; one compile for all tasks instead of one per task.
-Every episode has the layout seed, kitchen layout, object placement and instruction of the same episode
-of the per-task runs (only the policy / expert noise differs: it is drawn for ``T x N`` worlds); per-task
-wall / compile times are the shared program's divided by ``T``.
-
-Several tasks one at a time (the default form) share their programs too: one env of all the evaluated tasks
-(``envs.make(list_of_tasks)``) with ``N`` worlds, reset with every world on the task at hand, so the reset, the
-rollout's programs and the policy call are compiled once for all tasks instead of once per task
-(``shared_programs=False``: one MJX env and program per task). The first task's ``compile_s`` holds the rollout's
-compile, the others' are 0 (the reset compiles at the first reset, outside ``compile_s`` in either form).
+Several tasks run one at a time through ONE env of all of them (``envs.make(list_of_tasks)``: the kitchen model
+is shared, each world runs its own task's init / success / horizon) with ``N`` worlds, every batch reset with all
+its worlds on the task at hand (``env.reset(key, task_ids)``), so the reset, the rollout's programs and the policy
+call are compiled once for all tasks instead of once per task. The seeds, layouts, instructions and expert noise
+are those of the task's own env; a single task runs through its own env. The first task's ``compile_s`` holds the
+rollout's compile, the others' are 0 (the reset compiles at the first reset, inside the first task's ``setup_s``).
+This is the only execution mode since 2026-12-24 (docs/evaluation.md, "Execution mode": a program per task, with or
+without compiles in threads, and all tasks in one mixed batch measured no gain and were removed).
 On a 2-core CPU (2 worlds, 32^2) the 16-task env's reset compiled in 26 + 78 s (lower + XLA) against OpenDrawer's
 20 + 50 s alone, and its step in 18 + 53 s against 19 + 61 s.
 """
@@ -45,7 +41,8 @@ from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET
 
 
 class EvalCache:
-    """Envs keyed by (task, N, S, seed_offset, render) and compiled rollouts keyed by env + policy + options."""
+    """Envs keyed by (task or tuple of tasks, N worlds, S px, seed_offset, render) and compiled rollouts keyed by
+    env + policy + options."""
 
     def __init__(self):
         self.envs: dict[tuple, Any] = {}
@@ -111,28 +108,27 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
              max_steps: int | None = None, seed: int = 0, seed_offset: int = EVAL_SEED_OFFSET,
              params: Any = None, video_dir: str | Path | None = None, video_episodes: int = 0,
              time_policy: bool = True, cache: EvalCache | None = None,
-             log: Callable[[str], None] | None = print, compile_workers: int = 1,
-             one_program: bool = False, done: Mapping[str, dict] | None = None,
+             log: Callable[[str], None] | None = print, done: Mapping[str, dict] | None = None,
              on_task: Callable[[str, dict], None] | None = None, progress: bool = False,
-             shared_programs: bool = True, compile_only: bool = False) -> dict:
+             compile_only: bool = False) -> dict:
     """Closed-loop success of ``policy`` on ``tasks`` (see module docstring).
 
     Args:
       policy: a :class:`PolicyFn` or a reference policy name (``expert | random | zero``).
+      tasks: ``"all"`` (every implemented task), a comma-separated string or a sequence of task names; with more
+        than one, they share one env and its compiled programs (module docstring).
+      episodes / num_envs: episodes per task; worlds per batch (``N = min(num_envs, episodes)``).
+      resolution: camera resolution S (S x S px).
       params: the policy's params (default ``policy.params``); an argument of the compiled program.
       replan: actions executed per policy call (default: the policy's; forced to 1 for H = 1).
       max_steps: a cap on control steps per episode (default: none); each task still stops at its own horizon
-        (with a program per task too: a cap above a task's horizon is that horizon).
+        (a cap above the env's horizon, the longest evaluated task's, is that horizon).
       seed / seed_offset: PRNG seed of resets (batch b: ``PRNGKey(seed + 2b)``), policy noise
         (``PRNGKey(seed + 2b + 1)``) and instructions / the layout seed range (default: evaluation).
       video_dir, video_episodes: write MP4s of the first ``video_episodes`` episodes of every task.
-      compile_workers: with ``shared_programs=False``, > 1: before task i rolls out, tasks i .. i +
-        compile_workers - 1 are lowered (on this thread) and their XLA compiles run in up to this many threads
-        while earlier tasks roll out, so the first results (and ``on_task`` saves) come after
-        ``compile_workers`` lowerings, not after all; the results are the same as with 1.
-      shared_programs: several tasks one at a time through one env of all of them, so one compile serves every
-        task (module docstring); False: an env and programs per task (the form ``compile_workers`` overlaps).
-      one_program: all tasks in one mixed batch and one compiled program (module docstring).
+      time_policy: measure policy-call latency (``Rollout``'s ``time_policy``).
+      cache: the :class:`EvalCache` to build envs and compile rollouts in (default: a new one).
+      log: where the per-task result lines go (None: nowhere).
       done: entries of tasks already evaluated with these settings (``evaluate.py``'s partial results):
         those tasks are not run again and their entries are used as they are.
       on_task: called as ``on_task(task, entry)`` once each task's entry is final (to save it).
@@ -140,14 +136,14 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         compiling or rolling out; ``log`` lines are then written above it.
       compile_only: set up and compile the programs this evaluation runs (into JAX's persistent compilation
         cache, where one is set: a later evaluation with the same settings loads them) and roll nothing out.
-        Returns ``{"policy", "config", "compiled": {task: {setup_s, compile_s, policy_compile_s}}, "totals":
-        {"compile_s", "elapsed_s"}}``; with shared programs or one program only the first task is set up;
+        Returns ``{"policy", "config", "compiled": {task: {setup_s, compile_s, policy_compile_s, replan}},
+        "totals": {"compile_s", "elapsed_s"}}``; only the first task is set up (its programs are every task's);
         ``done`` is ignored and ``on_task`` never called.
-    Returns a JSON-able dict: ``policy``, ``config``, ``tasks`` (per task: successes, episodes, rate,
-    stderr, mean_length, policy_ms_median/mean, setup_s (env, batch 0's reset + instructions, with their compiles;
-    not in it when lowered ahead), compile_s (``policy_compile_s`` of it), wall_s, steps_per_s,
-    per-episode seeds, instructions, success, length, its videos), ``categories``, ``average``, ``totals``
-    (``done`` tasks' times included, except in ``elapsed_s``), ``videos``.
+    Returns a JSON-able dict: ``policy``, ``config`` (``shared_programs``: whether several tasks shared one env),
+    ``tasks`` (per task: successes, episodes, rate, stderr, mean_length, policy_ms_median/mean, setup_s (s: the env
+    build, batch 0's reset + instructions, with their compiles), compile_s (s; ``policy_compile_s`` of it), wall_s
+    (s), steps_per_s, per-episode seeds, instructions, success, length, its videos), ``categories``, ``average``,
+    ``totals`` (``done`` tasks' times included, except in ``elapsed_s``), ``videos``.
     """
     import envs
     if isinstance(policy, str) and policy not in REFERENCE_POLICIES:
@@ -156,8 +152,6 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         raise ValueError(f"episodes={episodes} and num_envs={num_envs} must be >= 1")
     if video_episodes and video_dir is None:
         raise ValueError("video_episodes > 0 needs video_dir")
-    if compile_workers < 1:
-        raise ValueError(f"compile_workers={compile_workers} must be >= 1")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps={max_steps} must be >= 1 (or None: each task's horizon)")
     names = task_names(tasks, envs.TASKS)
@@ -173,29 +167,12 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
     # the params every compiled program gets: through PolicyFn.prepare once per evaluation
     prepared = policy.program_params(params) if isinstance(policy, PolicyFn) else params
     done = {t: dict(done[t]) for t in names if t in (done or {}) and not compile_only}
-    todo = [t for t in names if t not in done]  # tasks evaluated one program each
+    todo = [t for t in names if t not in done]
     bar = Progress(len(names) * episodes, len(done) * episodes, log, enabled=progress)
     log = bar.write
-    if one_program and len(todo) > 1:
-        per_task = _one_program(policy, todo, episodes, n, resolution, replan, max_steps, seed, seed_offset,
-                                prepared, video_dir, k_video, time_policy, cache, render, label, log, bar,
-                                compile_only)
-        for task in todo:
-            if on_task is not None and not compile_only:
-                on_task(task, per_task[task])
-        todo = []
-
-    group = tuple(names) if shared_programs and len(todo) > 1 else None  # the env all tasks share, if any
+    group = tuple(names) if len(todo) > 1 else None  # the env all tasks share (None: a task's own env)
     if compile_only and group:
         todo = todo[:1]  # the first task compiles the programs every task shares
-
-    def setup(task):
-        env_key = (group or task, n, resolution, seed_offset, render)
-        env = cache.env(*env_key)
-        pol = cache.policy(policy, env_key, env)
-        ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=_step_cap(max_steps, env),
-                           video_worlds=k_video, time_policy=time_policy)
-        return env, pol, pol.params if prepared is None else prepared, ro
 
     def batch_inputs(env, pol, task, b):
         # Batch b: reset key PRNGKey(seed + 2b), rollout key PRNGKey(seed + 2b + 1). Batch 0 thus has the
@@ -208,42 +185,25 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
         lang = pol.encode(instr) if pol.encode is not None else {}
         return state0, (instr, instruction_slots(task, templated)), lang, jax.random.PRNGKey(seed + 2 * b + 1)
 
-    pending, first = {}, {}  # task -> future of its compile / its batch-0 inputs (compile_workers > 1)
-    pool, ahead = None, compile_workers if compile_workers > 1 and len(todo) > 1 and not group else 0
-    lowered = 0  # todo[:lowered] are lowered, their compiles submitted to the pool
-
-    def lower_ahead(upto: int) -> None:  # trace + lower here (Python), XLA compiles in the pool
-        nonlocal lowered
-        while lowered < min(upto, len(todo)):
-            task = todo[lowered]
-            bar.phase(task, "lowering")
-            env, pol, p, ro = setup(task)
-            first[task] = batch_inputs(env, pol, task, 0)
-            state0, _, lang, k_roll = first[task]
-            ro.lower(p, state0, lang, k_roll)
-            pending[task] = pool.submit(ro.compile, p, state0, lang, k_roll)
-            lowered += 1
-
     try:
-        if ahead:
-            from concurrent.futures import ThreadPoolExecutor
-            pool = ThreadPoolExecutor(max_workers=compile_workers, thread_name_prefix="eval-compile")
-        for i, task in enumerate(todo):
-            if ahead:  # a window of `ahead` tasks: this one and the next ones lowered, compiling meanwhile
-                lower_ahead(i + ahead)
+        for task in todo:
             bar.phase(task, "building the env")
             t_set = time.perf_counter()
-            env, pol, p, ro = setup(task)
-            succ, length, seeds, texts, slots, lat, wall, steps, compile_s = [], [], [], [], [], [], 0.0, 0, 0.0
+            env_key = (group or task, n, resolution, seed_offset, render)
+            env = cache.env(*env_key)
+            pol = cache.policy(policy, env_key, env)
+            ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=_step_cap(max_steps, env),
+                               video_worlds=k_video, time_policy=time_policy)
+            p = pol.params if prepared is None else prepared
+            succ, length, seeds, texts, slots, lat, wall, steps = [], [], [], [], [], [], 0.0, 0
             task_videos: list[str] = []
             for b in range(batches):
-                state0, (instr, slot), lang, k_roll = first.pop(task) if b == 0 and task in first else \
-                    batch_inputs(env, pol, task, b)
+                state0, (instr, slot), lang, k_roll = batch_inputs(env, pol, task, b)
                 if b == 0:
                     setup_s = time.perf_counter() - t_set  # env build (once per env), reset, instructions + encoding
                     bar.phase(task, "compiling")
-                    fresh = task in pending or not ro.compiled  # shared programs: 0 s after the first task
-                    compile_s = pending.pop(task).result() if task in pending else ro.compile(p, state0, lang, k_roll)
+                    fresh = not ro.compiled  # 0 s after the first task (its programs are every task's)
+                    compile_s = ro.compile(p, state0, lang, k_roll)
                     compile_s, policy_s = (compile_s, ro.policy_compile_s) if fresh else (0.0, 0.0)
                     if compile_only:
                         break
@@ -274,15 +234,12 @@ def evaluate(policy: str | PolicyFn, tasks: str | Sequence[str] = "all", episode
             if on_task is not None:
                 on_task(task, per_task[task])
     finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
         bar.close()
     if not compile_only:
         per_task = {t: done[t] if t in done else per_task[t] for t in names}
     config = {"episodes": episodes, "num_envs": n, "resolution": resolution,
               "replan": next(iter(per_task.values()))["replan"], "max_steps": max_steps, "seed": seed,
-              "seed_offset": seed_offset, "one_program": bool(one_program),
-              "shared_programs": group is not None, "kitchen": kitchen_fingerprint()}
+              "seed_offset": seed_offset, "shared_programs": group is not None, "kitchen": kitchen_fingerprint()}
     compile_total = sum(e["compile_s"] for e in per_task.values())
     if compile_only:
         return {"policy": label, "config": config, "compiled": per_task,
@@ -304,8 +261,8 @@ def _compiled_entry(setup_s: float, compile_s: float, policy_s: float, ro: Rollo
 
 
 def _step_cap(max_steps: int | None, env) -> int | None:
-    """The rollout's ``max_steps`` in every form: the cap, at most ``env.horizon`` (each world still stops at its own
-    task's horizon), or None (the horizon)."""
+    """The rollout's ``max_steps`` (control steps): the cap, at most ``env.horizon`` (each world still stops at its
+    own task's horizon), or None (the horizon)."""
     return None if max_steps is None else min(max_steps, env.horizon)
 
 
@@ -330,62 +287,3 @@ def _log_entry(log, label: str, task: str, entry: dict) -> None:
             f"compile {entry['compile_s']:.1f}s, run {entry['wall_s']:.1f}s, "
             f"{entry['steps_per_s'] or 0:.1f} world-steps/s")
 
-
-def _one_program(policy, names, episodes, n, resolution, replan, max_steps, seed, seed_offset, params,
-                 video_dir, k_video, time_policy, cache, render, label, log, bar, compile_only=False) -> dict:
-    """``evaluate(one_program=True)``: T tasks x n worlds in one mixed env; world w does task w mod T."""
-    t_n, t_set = len(names), time.perf_counter()
-    env_key = (tuple(names), t_n * n, resolution, seed_offset, render)
-    env = cache.env(*env_key)
-    pol = cache.policy(policy, env_key, env)
-    ro = cache.rollout(env_key, env, pol, replan=replan, max_steps=_step_cap(max_steps, env),
-                       video_worlds=k_video * t_n, time_policy=time_policy)
-    p = pol.params if params is None else params
-    res = {t: {"succ": [], "length": [], "seeds": [], "texts": [], "slots": [], "videos": []} for t in names}
-    lat, wall, steps, compile_s = [], 0.0, 0, 0.0
-    for b in range(math.ceil(episodes / n)):
-        # World ti + j*T (task ti, its j-th world) gets the layout seed world j of a per-task run gets: the
-        # same layouts, object placements and instructions as evaluating each task on its own.
-        k_reset = jax.random.PRNGKey(seed + 2 * b)
-        state0 = env.reset(k_reset, seeds=jnp.repeat(env.layout_seeds(k_reset, n), t_n))
-        templated = env.instruction(state0)
-        instr, slot = [""] * (t_n * n), [None] * (t_n * n)
-        for ti, task in enumerate(names):
-            for j, text in enumerate(eval_instructions(task, templated[ti::t_n], seed, b)):
-                instr[ti + j * t_n] = text
-            for j, value in enumerate(instruction_slots(task, templated[ti::t_n])):
-                slot[ti + j * t_n] = value
-        lang = pol.encode(instr) if pol.encode is not None else {}
-        k_roll = jax.random.PRNGKey(seed + 2 * b + 1)
-        if b == 0:
-            setup_s = time.perf_counter() - t_set  # env, reset, instructions + their encoding
-            bar.phase(f"{t_n} tasks", "compiling")
-            compile_s = ro.compile(p, state0, lang, k_roll)
-            if compile_only:
-                return {names[0]: _compiled_entry(setup_s, compile_s, ro.policy_compile_s, ro)}
-        bar.phase(f"{t_n} tasks", f"batch {b + 1}/{math.ceil(episodes / n)}")
-        out = ro(p, state0, lang, k_roll)
-        keep = min(n, episodes - b * n)
-        bar.update(keep * t_n)
-        for ti, task in enumerate(names):
-            idx = np.arange(ti, t_n * n, t_n)[:keep]
-            r = res[task]
-            r["succ"] += out["success"][idx].tolist()
-            r["length"] += out["length"][idx].tolist()
-            r["seeds"] += out["seed"][idx].tolist()
-            r["texts"] += [instr[i] for i in idx]
-            r["slots"] += [slot[i] for i in idx]
-            if b == 0 and k_video:
-                from dem_jax.evaluation.video import write_task_videos
-                r["videos"] = write_task_videos(video_dir, task, out, idx[:k_video], instr, env.control_dt)
-        lat += out["policy_ms"].tolist()
-        wall += out["wall_s"]
-        steps += out["world_steps"]
-    per_task = {}
-    for task in names:  # each task's share of the one program: compile, wall time and world-steps / T
-        r = res[task]
-        per_task[task] = _task_entry(task, r["succ"], r["length"], r["seeds"], r["texts"], r["slots"], lat,
-                                     compile_s / t_n, wall / t_n, steps // t_n, n, math.ceil(episodes / n), ro.replan)
-        per_task[task].update(videos=r["videos"], setup_s=setup_s / t_n)
-        _log_entry(log, label, task, per_task[task])
-    return per_task
