@@ -22,6 +22,7 @@ import numpy as np
 from dem_jax.argtypes import int_at_least
 from dem_jax.data import video, writer
 from dem_jax.data.encoder_procs import EncoderProcesses
+from dem_jax.data.lerobot import FORMATS
 from envs import collect
 
 
@@ -78,6 +79,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="frames on the default device, converted to YUV planes there (envs.collect --device-planes)")
     p.add_argument("--preset", default="veryfast", choices=video.PRESETS,
                    help="libx264 speed preset (envs.collect --preset)")
+    p.add_argument("--format", default="v3.0", choices=FORMATS,
+                   help="dataset format (envs.collect --format; v3.0 adds the flush that joins the batch's files)")
     a = p.parse_args(argv)
     if a.encode_procs and a.encoder_threads != 1:
         p.error("--encoder-threads applies to encoders in the recording threads, not with --encode-procs")
@@ -98,7 +101,8 @@ def main(argv=None) -> None:
         env = FrameEnv(a.worlds, a.resolution, on_device=a.device_planes)
         summaries.append(collect.collect_task("OpenDrawer", env, act, f"{out}/{j}", episodes=a.worlds,
                                               resolution=a.resolution, progress=False, encode_pool=pool,
-                                              preset=a.preset, device_planes=a.device_planes, encoders=procs))
+                                              preset=a.preset, device_planes=a.device_planes, encoders=procs,
+                                              dataset_format=a.format))
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=one, args=(j,)) for j in range(a.tasks)]
@@ -115,7 +119,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"{a.tasks - len(summaries)} task(s) failed (see above)")
     frames = a.tasks * frames_recorded(a.worlds, a.worlds)
     print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}, "
-          f"encode threads {a.encode_threads}, encode procs {a.encode_procs}, preset {a.preset}"
+          f"encode threads {a.encode_threads}, encode procs {a.encode_procs}, preset {a.preset}, {a.format}"
           f"{', device planes' if a.device_planes else ''}: "
           f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
           f"record_s {[s['record_s'] for s in summaries]}, sim_s {[s['sim_s'] for s in summaries]}")

@@ -1,4 +1,4 @@
-"""Collect scripted-expert demonstrations into LeRobot v2.1 datasets (one dataset per task).
+"""Collect scripted-expert demonstrations into LeRobot datasets (one dataset per task; v3.0, or --format v2.1).
 
     python -m envs.collect --tasks all --episodes 500 --out data/kitchen --resolution 64 --num-worlds 16
 
@@ -46,8 +46,9 @@ from pathlib import Path
 from dem_jax.argtypes import float_at_least, int_at_least, parsed_tasks
 from dem_jax.data.encoder_procs import EncoderProcesses
 from dem_jax.data.errors import DatasetError
-from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, atomic_write_text, read_json  # noqa: F401 - keys re-exported
-from dem_jax.data.video import PRESETS
+from dem_jax.data.lerobot import (ACTION_KEY, FORMATS, STATE_KEY, atomic_write_text,  # noqa: F401 - keys re-exported
+                                  read_json)
+from dem_jax.data.video import PRESETS, auto_pix_fmt  # noqa: F401 - auto_pix_fmt re-exported
 from dem_jax.data.writer import DatasetWriter, kitchen_features
 from envs.recording import rollout_batch
 
@@ -56,11 +57,6 @@ def _progress(total: int, initial: int, desc: str, position: int | None = None):
     from tqdm import tqdm
     return tqdm(total=total, initial=initial, desc=desc, unit="ep", dynamic_ncols=True,
                 file=sys.stderr, position=position)
-
-
-def auto_pix_fmt(resolution: int) -> str:
-    """yuv444p below 128 px (4:2:0 chroma costs small renders ~5 dB), yuv420p from 128 px on."""
-    return "yuv444p" if resolution < 128 else "yuv420p"
 
 
 def _step_hook(bar, batch: int, horizon: int):
@@ -94,11 +90,12 @@ def _check_kitchen(state_path: Path, recorded: str | None, kitchen: str | None, 
 
 
 def open_dataset(root: Path, env, features: dict, fps: float, crf: int, preset: str, encoders,
-                 episodes: int) -> tuple[DatasetWriter, Path, int, int, str | None]:
+                 episodes: int, dataset_format: str | None = None) -> tuple[DatasetWriter, Path, int, int, str | None]:
     """A task's dataset at ``root``, opened (resumed) for collecting ``episodes``: (writer, its meta/collect.json,
     the next batch number, the worlds rolled out so far, the env's kitchen fingerprint or None). Refuses a dataset
     recorded on another kitchen (``_check_kitchen``); an empty one gets the fingerprint at once."""
-    writer = DatasetWriter(root, features, fps=fps, crf=crf, preset=preset, encoders=encoders)
+    writer = DatasetWriter(root, features, fps=fps, crf=crf, preset=preset, encoders=encoders,
+                           dataset_format=dataset_format)
     state_path = root / "meta" / "collect.json"
     saved = read_json(state_path) if state_path.is_file() else {}
     next_batch = max([int(saved.get("next_batch", 0))] +
@@ -111,7 +108,9 @@ def open_dataset(root: Path, env, features: dict, fps: float, crf: int, preset: 
 
 
 def save_progress(state_path: Path, next_batch: int, worlds: int, writer: DatasetWriter, kitchen: str | None) -> None:
-    """meta/collect.json after a batch: the next batch number, worlds rolled out, episodes, kitchen."""
+    """After a batch: the writer's staged episodes flushed (v3.0: readers see the finished batches), then
+    meta/collect.json: the next batch number, worlds rolled out, episodes, kitchen."""
+    writer.flush()
     atomic_write_text(state_path, json.dumps({"next_batch": next_batch, "worlds": worlds,
                                               "episodes": writer.num_episodes, "kitchen": kitchen}))
 
@@ -137,7 +136,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
                  max_batches: int | None = None, progress: bool = True,
                  patience: float = 2.0, stop: threading.Event | None = None,
                  position: int | None = None, encode_pool=None, device_planes: bool = False,
-                 encoders=None, give_up: int = GIVE_UP) -> dict:
+                 encoders=None, give_up: int = GIVE_UP, dataset_format: str | None = None) -> dict:
     """Collect ``task`` into ``<out>/<task>`` until it holds ``episodes`` episodes (resumable).
 
     ``stop`` (set by another thread) ends the task after the batch in flight; ``position`` is the
@@ -157,7 +156,7 @@ def collect_task(task: str, env, act, out: str | Path, episodes: int, resolution
     fps = 1.0 / float(getattr(env, "control_dt", 0.05))
     writer, state_path, next_batch, worlds, kitchen = open_dataset(
         Path(out) / task, env, kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt), fps, crf, preset, encoders,
-        episodes)
+        episodes, dataset_format)
     start_eps, t0 = writer.num_episodes, time.time()
     bar = _progress(episodes, min(start_eps, episodes), task, position) if progress else None
     base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
@@ -211,8 +210,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="convert frames to the encoders' YUV planes on the device (half the bytes to the host, no "
                         "libswscale per frame); slower on a CPU, not yet timed on a GPU host")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
-                   help="auto: yuv444p below 128 px (chroma subsampling costs small renders "
-                        "~5 dB PSNR), else yuv420p (the Kitchen-Demos format; 2x faster decode)")
+                   help="auto: yuv420p (H.264 High: browsers and every LeRobot decoder play it); yuv444p keeps more "
+                        "chroma at small sizes but browsers often cannot play it (docs/data.md)")
+    p.add_argument("--format", default=None, choices=FORMATS,
+                   help="LeRobot dataset format of new datasets (default v3.0, what lerobot>=0.4 reads; an existing "
+                        "dataset is resumed in its own format)")
     p.add_argument("--max-batches", type=int_at_least(1), default=None, help="stop each task after N batches")
     p.add_argument("--max-minutes", type=float_at_least(0.0, strict=True), default=None,
                    help="start no new batch after this many minutes (the batches in flight finish and the "
@@ -297,7 +299,8 @@ def main(argv=None) -> int:
                                pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
                                patience=args.patience, stop=stop,
                                position=i if args.workers > 1 else None, encode_pool=encode_pool,
-                               device_planes=args.device_planes, encoders=encoders, give_up=args.give_up)
+                               device_planes=args.device_planes, encoders=encoders, give_up=args.give_up,
+                               dataset_format=args.format)
         print(json.dumps(summary), flush=True)
         return summary
 
@@ -308,7 +311,7 @@ def main(argv=None) -> int:
             list(names), env, jax.jit(envs.expert(env).act), args.out, args.episodes, args.resolution,
             seed=args.seed, crf=args.crf, pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
             patience=args.patience, stop=stop, encode_pool=encode_pool, device_planes=args.device_planes,
-            encoders=encoders, refill=args.refill, give_up=args.give_up)
+            encoders=encoders, refill=args.refill, give_up=args.give_up, dataset_format=args.format)
         for s in summaries:
             print(json.dumps(s), flush=True)
         return summaries, timing

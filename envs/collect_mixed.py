@@ -33,7 +33,8 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
                   crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast", max_batches: int | None = None,
                   progress: bool = True, patience: float = 2.0, stop: threading.Event | None = None,
                   encode_pool=None, device_planes: bool = False, encoders=None,
-                  refill: bool = False, give_up: int | None = None) -> tuple[list[dict], dict]:
+                  refill: bool = False, give_up: int | None = None,
+                  dataset_format: str | None = None) -> tuple[list[dict], dict]:
     """Collect ``tasks`` (the env's tasks, in its order) into ``<out>/<task>`` until each holds ``episodes``.
 
     ``env`` is a mixed env over ``tasks`` whose ``reset(key, task_ids=...)`` takes each world's task index;
@@ -54,7 +55,8 @@ def collect_mixed(tasks: list[str], env, act, out: str | Path, episodes: int, re
         pix_fmt = auto_pix_fmt(resolution)
     fps = 1.0 / float(getattr(env, "control_dt", 0.05))
     feats = kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt)
-    opened = {t: open_dataset(Path(out) / t, env, feats, fps, crf, preset, encoders, episodes) for t in tasks}
+    opened = {t: open_dataset(Path(out) / t, env, feats, fps, crf, preset, encoders, episodes, dataset_format)
+              for t in tasks}
     writers = {t: o[0] for t, o in opened.items()}
     paths = {t: o[1] for t, o in opened.items()}
     next_batch = max(o[2] for o in opened.values())   # the batch counter the tasks share

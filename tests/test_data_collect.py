@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 
 import jax
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 import envs
@@ -67,7 +68,9 @@ def fake_act(state, key):
 
 
 def _episodes(root):
-    return [json.loads(line) for line in (root / "meta/episodes.jsonl").read_text().splitlines()]
+    """The committed episode rows of a dataset, either format (v3.0: flushed and still staged)."""
+    from dem_jax.data.writer import DatasetWriter
+    return DatasetWriter(root).episodes
 
 
 def test_collect_keeps_successes_and_resumes_without_duplicates(tmp_path):
@@ -211,8 +214,9 @@ def test_workers_collect_the_same_episodes_as_one_at_a_time(tmp_path, monkeypatc
     assert lines[-1]["new_episodes"] == 15 and lines[-1]["workers"] == 3
     assert lines[-1]["encode_procs"] == 2 and lines[-1]["encode_threads"] == 1
     videos = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*.mp4"))
-    assert len(videos) == 30 and all((tmp_path / "one" / v).read_bytes() == (tmp_path / "three" / v).read_bytes()
-                                     for v in videos)
+    batches = sum(len({r["batch"] for r in _episodes(tmp_path / "one" / t)}) for t in envs.TASKS)
+    assert len(videos) == 2 * batches
+    assert all((tmp_path / "one" / v).read_bytes() == (tmp_path / "three" / v).read_bytes() for v in videos)
     assert lines[-1]["record_s"] == pytest.approx(sum(x["record_s"] for x in lines[:3]), abs=0.2)
     for task in ("OpenDrawer", "CloseFridge", "OpenCabinet"):
         assert _dataset_rows(tmp_path / "one" / task) == _dataset_rows(tmp_path / "three" / task)
@@ -333,7 +337,7 @@ def test_an_encode_pool_and_encoder_processes_write_the_same_files(tmp_path):
 
     def files(root):
         return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-                if p.is_file() and p.suffix in (".mp4", ".parquet", ".jsonl")}
+                if p.is_file() and p.suffix in (".mp4", ".parquet", ".jsonl") and p.name != "stats.json"}
 
     collect.collect_task("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "serial", episodes=8,
                          resolution=16, progress=False)
@@ -346,7 +350,8 @@ def test_an_encode_pool_and_encoder_processes_write_the_same_files(tmp_path):
                                  resolution=16, progress=False, encoders=procs)
     assert s["episodes"] == 8
     serial = files(tmp_path / "serial" / "OpenDrawer")
-    assert sum(k.endswith(".mp4") for k in serial) == 16
+    batches = len({r["batch"] for r in _episodes(tmp_path / "serial" / "OpenDrawer")})
+    assert batches == 2 and sum(k.endswith(".mp4") for k in serial) == 2 * batches   # v3.0: a file per batch
     for form in ("pool", "procs"):
         other = files(tmp_path / form / "OpenDrawer")
         assert serial.keys() == other.keys() and [k for k in serial if serial[k] != other[k]] == [], form
@@ -361,7 +366,7 @@ def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatc
         assert collect.main(["--tasks", "OpenDrawer", "--episodes", "2", "--out", str(tmp_path / preset),
                              "--resolution", "16", "--num-worlds", "4", "--preset", preset]) == 0
         videos = sorted((tmp_path / preset / "OpenDrawer").rglob("*.mp4"))
-        assert len(videos) == 4
+        assert len(videos) == 2   # v3.0: one file per camera
         want = b"cabac=0" if preset == "ultrafast" else b"cabac=1"
         assert all(want in v.read_bytes() for v in videos), preset
     with pytest.raises(SystemExit):
@@ -381,10 +386,10 @@ def test_device_planes_record_the_same_episodes(tmp_path, monkeypatch, capsys):
                              "--resolution", "16", "--num-worlds", "4", *extra]) == 0
     rgb, planes = tmp_path / "rgb" / "OpenDrawer", tmp_path / "planes" / "OpenDrawer"
     assert _dataset_rows(rgb) == _dataset_rows(planes)
-    for name in ("episodes_stats.jsonl", "episodes.jsonl"):
-        assert (rgb / "meta" / name).read_text() == (planes / "meta" / name).read_text()
+    episodes = "meta/episodes/chunk-000/file-000.parquet"   # rows, per-episode (image) stats, video spans
+    assert pq.read_table(rgb / episodes).to_pylist() == pq.read_table(planes / episodes).to_pylist()
     videos = sorted(p.relative_to(rgb) for p in rgb.rglob("*.mp4"))
-    assert len(videos) == 6 and videos == sorted(p.relative_to(planes) for p in planes.rglob("*.mp4"))
+    assert len(videos) == 2 and videos == sorted(p.relative_to(planes) for p in planes.rglob("*.mp4"))
     for v in videos:
         a, b = decode_video(rgb / v).astype(int), decode_video(planes / v).astype(int)
         assert a.shape == b.shape and np.abs(a - b).mean() < 2.0  # crf 10 on 16 px frames: ~1.2

@@ -8,8 +8,8 @@ import pytest
 import envs
 from envs import collect, collect_mixed
 
-from dem_jax.data import LeRobotDataset
-from dem_jax.data.video import decode_video
+from dem_jax.data import DatasetWriter, LeRobotDataset
+from dem_jax.data.lerobot import readable_episodes
 
 TASKS = ("OpenDrawer", "CloseFridge", "OpenCabinet")
 
@@ -61,7 +61,8 @@ def fake_act(state, key):
 
 
 def _rows(root):
-    return [json.loads(x) for x in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
+    """The committed episode rows (v3.0: flushed and still staged), as the collector's resume sees them."""
+    return DatasetWriter(root).episodes
 
 
 def _patch_registry(monkeypatch, made):
@@ -98,7 +99,7 @@ def test_one_env_fills_every_task_and_a_rerun_resumes(tmp_path, monkeypatch, cap
         for i in range(4):
             state = ds.read_lowdim(i, (collect.STATE_KEY,))[collect.STATE_KEY]
             assert np.all(state[:, 0] == k)
-        frames = decode_video(next((tmp_path / task / "videos").rglob("episode_000000.mp4")))
+        frames = ds.read_video(0, "observation.images.robot0_agentview_left")
         assert abs(float(frames[0].mean()) - 40 * k) < 3
     # a task that is done gets no more worlds: every reset after the first gives worlds only to tasks still short
     first_done = [len({int(r["batch"]) for r in _rows(tmp_path / t)}) for t in TASKS]
@@ -129,22 +130,23 @@ def test_worlds_follow_the_tasks_still_short(tmp_path):
 
 
 def test_a_crash_mid_batch_loses_nothing_committed_and_a_rerun_completes(tmp_path):
-    """Ctrl-C in the middle of a mixed batch: the episodes committed before it stay (datasets readable, no partial
-    episode), and a re-run fills every task from new batches."""
+    """Ctrl-C in the middle of a mixed batch: the episodes committed before it stay (no partial episode; v3.0
+    keeps the unfinished batch's episodes staged, readers see the finished batches), and a re-run fills every task
+    from new batches."""
     env = FakeMixedEnv(TASKS, num_worlds=6, crash_at_call=6)  # step 5 is dispatched before step 4 is recorded
     with pytest.raises(KeyboardInterrupt):
         collect_mixed.collect_mixed(list(TASKS), env, fake_act, tmp_path, 4, 16, progress=False)
     before = {t: _rows(tmp_path / t) for t in TASKS}
     assert sum(map(len, before.values())) > 0   # some worlds succeeded before the crash (goals 2-8 steps)
-    for t in TASKS:   # as many parquet files / videos as committed episodes; an empty dataset holds none
-        assert len(list((tmp_path / t / "data").rglob("*.parquet"))) == len(before[t])
-        assert len(list((tmp_path / t / "videos").rglob("*.mp4"))) == 2 * len(before[t])
-        if before[t]:
-            assert LeRobotDataset(tmp_path / t).num_episodes == len(before[t])
+    for t in TASKS:   # the crash came in the first batch: every committed episode is staged, with its files
+        assert readable_episodes(tmp_path / t) == 0 and not list((tmp_path / t / "data").rglob("*.parquet"))
+        staged = sorted((tmp_path / t / ".staging").glob("episode_*"))
+        assert len(staged) == len(before[t]) and all(len(list(d.glob("*.mp4"))) == 2 for d in staged)
     summaries, _ = collect_mixed.collect_mixed(list(TASKS), FakeMixedEnv(TASKS, 6), fake_act, tmp_path, 4, 16,
                                                progress=False)
     assert [s["episodes"] for s in summaries] == [4, 4, 4]
     for t in TASKS:
+        assert LeRobotDataset(tmp_path / t).num_episodes == 4 and not (tmp_path / t / ".staging").exists()
         rows = _rows(tmp_path / t)
         assert rows[:len(before[t])] == before[t] and min(int(r["batch"]) for r in rows[len(before[t]):]) >= 1
 

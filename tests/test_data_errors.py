@@ -16,7 +16,8 @@ VIDEO = "videos/chunk-000/observation.images.robot0_eye_in_hand/episode_000001.m
 
 @pytest.fixture()
 def root(tmp_path):
-    make_synthetic_dataset(tmp_path / "ds", num_episodes=3, length=(6, 8), size=16, finalize=False)
+    make_synthetic_dataset(tmp_path / "ds", num_episodes=3, length=(6, 8), size=16, finalize=False,
+                           dataset_format="v2.1")   # the v2.1 per-episode files; v3.0: test_data_lerobot_v3.py
     return tmp_path / "ds"
 
 

@@ -1,4 +1,5 @@
-"""LeRobot v2.1 writer / reader: layout, bit-exact round trip, video fidelity, crash-safe resume."""
+"""LeRobot writer / reader (v2.1 layout here, v3.0 in test_data_lerobot_v3.py): bit-exact round trip in both
+formats, video fidelity, crash-safe resume."""
 import inspect
 import json
 import os
@@ -19,16 +20,18 @@ def psnr(a, b):
     return 10 * np.log10(255.0 ** 2 / mse)
 
 
+@pytest.mark.parametrize("fmt", ["v3.0", "v2.1"])
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_round_trip_bit_identical(tmp_path, dtype):
+def test_round_trip_bit_identical(tmp_path, dtype, fmt):
     rng = np.random.default_rng(0)
-    w = DatasetWriter(tmp_path / "ds", kitchen_features(32, dtype=dtype, pix_fmt="yuv444p"))
+    w = DatasetWriter(tmp_path / "ds", kitchen_features(32, dtype=dtype, pix_fmt="yuv444p"), dataset_format=fmt)
     eps = [synthetic_episode(rng, t, 32, dtype=np.dtype(dtype)) for t in (9, 14)]
     eps[0]["observation.state"][3, 5] = np.finfo(dtype).tiny  # subnormal-adjacent values survive
     for i, ep in enumerate(eps):
         assert w.add_episode(ep, f"task {i}", {"task_name": "T"}) == i
     w.finalize()
     ds = open_dataset(tmp_path / "ds")
+    assert ds.v3 == (fmt == "v3.0") and ds.info["codebase_version"] == fmt
     assert ds.num_episodes == 2 and ds.num_frames == 23
     for i, ep in enumerate(eps):
         low = ds.read_lowdim(i, ("frame_index", "timestamp", "index"))
@@ -47,7 +50,7 @@ def test_round_trip_bit_identical(tmp_path, dtype):
 
 def test_layout_files_and_info(tmp_path):
     rng = np.random.default_rng(1)
-    w = DatasetWriter(tmp_path / "ds", kitchen_features(32))
+    w = DatasetWriter(tmp_path / "ds", kitchen_features(32), dataset_format="v2.1")
     w.add_episode(synthetic_episode(rng, 6, 32), "open the drawer", {"task_name": "OpenDrawer"})
     w.finalize()
     root = tmp_path / "ds"
@@ -86,7 +89,7 @@ def test_video_psnr_and_resize(tmp_path):
 def test_resume_after_crash_never_corrupts_or_duplicates(tmp_path):
     rng = np.random.default_rng(3)
     root = tmp_path / "ds"
-    w = DatasetWriter(root, kitchen_features(32))
+    w = DatasetWriter(root, kitchen_features(32), dataset_format="v2.1")
     for _ in range(2):
         w.add_episode(synthetic_episode(rng, 5, 32), "t")
     # Simulate a crash in the middle of committing episode 2: its files are in place, its stats
@@ -97,8 +100,8 @@ def test_resume_after_crash_never_corrupts_or_duplicates(tmp_path):
     rec = w.recorder()
     rec.add({**{c: np.zeros((32, 32, 3), np.uint8) for c in CAMS},
              "observation.state": np.zeros(16), "action": np.zeros(12)})
-    w2 = DatasetWriter(root, kitchen_features(32))
-    assert w2.num_episodes == 2
+    w2 = DatasetWriter(root, kitchen_features(32))   # resumes in the dataset's format
+    assert w2.num_episodes == 2 and w2.format == "v2.1"
     assert not (root / "data/chunk-000/episode_000002.parquet").exists()
     assert not (root / ".tmp").exists() or not any((root / ".tmp").iterdir())
     assert len((root / "meta/episodes_stats.jsonl").read_text().splitlines()) == 2
@@ -176,7 +179,7 @@ def test_planes_converted_on_the_device_match_libswscale(tmp_path, pix_fmt):
 
     feats = kitchen_features(32, pix_fmt=pix_fmt)
     for form in ("rgb", "planes"):
-        w = DatasetWriter(tmp_path / form, feats)
+        w = DatasetWriter(tmp_path / form, feats, dataset_format="v2.1")
         rec = w.recorder()
         for t in range(len(frames)):
             img = (frames[t] if form == "rgb" else

@@ -22,7 +22,7 @@ TOOLS = ["train.py", "evaluate.py", *(f"envs/{n}.py" for n in ("bench", "collect
          *(f"dem_jax/{n}.py" for n in ("bench", "profiling", "training/bench", "training/curves", "data/bench",
                                        "evaluation/bench")),
          *(f"benchmarks/{n}.py" for n in ("collect_record", "device_assets", "eval_split", "host_overhead",
-                                             "pack_wheels", "policy_call"))]
+                                             "lerobot_conformance", "pack_wheels", "pix_fmt_psnr", "policy_call"))]
 # placeholders the docs use, and what stands in for them here
 PLACEHOLDERS = {"<run>": "runs/dem", "runs/<run>": "runs/dem", "<seed>": "0", "<T>": "OpenDrawer",
                 "DIR": "/tmp/out", "PATH": "/tmp/out.json", "N": "2"}

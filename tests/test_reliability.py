@@ -77,6 +77,56 @@ def test_an_interrupted_collection_is_resumed_not_trained_on(tmp_path, monkeypat
     assert data.recorded_episodes(root / "OpenDrawer") == 0
 
 
+@pytest.mark.parametrize("fmt", ["v3.0", "v2.1"])
+def test_an_interrupted_collection_resumes_in_its_format_and_completes(tmp_path, monkeypatch, fmt):
+    """Ctrl-C after some committed episodes (v3.0: still staged, not yet flushed; v2.1: in episodes.jsonl): the
+    trainer hands the task back to the collector (v3.0 counts only what readers see), whose re-run keeps the
+    committed episodes, flushes and completes; then the data loads."""
+    from dem_jax.data import DatasetWriter, kitchen_features, open_dataset
+    from dem_jax.data.synthetic import synthetic_episode
+    from dem_jax.training import data
+    rng = np.random.default_rng(0)
+    for task in ("OpenDrawer", "TurnOnSinkFaucet"):
+        w = DatasetWriter(tmp_path / task, kitchen_features(32), dataset_format=fmt)
+        for i in range(2):
+            w.add_episode(synthetic_episode(rng, 5, 32), "open it", {"task_name": task, "batch": i})
+        del w   # interrupted: no finalize
+    counted = {t: data.recorded_episodes(tmp_path / t) for t in ("OpenDrawer", "TurnOnSinkFaucet")}
+    assert counted == dict.fromkeys(counted, 0 if fmt == "v3.0" else 2)
+    calls = []
+
+    def collect(config, tasks):   # the collector's resume: reopen (recover), add the missing episode, finalize
+        calls.append(list(tasks))
+        for t in tasks:
+            w = DatasetWriter(tmp_path / t, kitchen_features(32))
+            assert w.format == fmt and w.num_episodes == 2 and [r["batch"] for r in w.episodes] == [0, 1]
+            w.add_episode(synthetic_episode(rng, 5, 32), "open it", {"task_name": t, "batch": 2})
+            w.finalize()
+    monkeypatch.setattr(data, "generate_demos", collect)
+    cfg = load_config("dem.py:tiny", [f"data.dataset_dir={tmp_path}", "data.collect.episodes_per_task=3",
+                                      "data.image_size=32"])
+    source, stats, instructions, _ = data.make_data(cfg, 4)
+    assert calls == [["OpenDrawer", "TurnOnSinkFaucet"]]
+    assert open_dataset(tmp_path / "OpenDrawer").num_episodes == 3 and "open it" in instructions
+    assert next(iter(source))["images"].shape[0] == 4
+    source.close()
+
+
+def test_a_torn_last_line_of_the_v3_staging_journal_is_not_counted(tmp_path):
+    from dem_jax.data import DatasetWriter, kitchen_features
+    from dem_jax.data.synthetic import synthetic_episode
+    w = DatasetWriter(tmp_path, kitchen_features(32))
+    for _ in range(2):
+        w.add_episode(synthetic_episode(np.random.default_rng(0), 4, 32), "t")
+    journal = tmp_path / ".staging" / "episodes.jsonl"
+    journal.write_text(journal.read_text()[:-20])   # the second line torn by a crash
+    w2 = DatasetWriter(tmp_path, kitchen_features(32))
+    assert w2.num_episodes == 1 and not (tmp_path / ".staging" / "episode_000001").exists()
+    w2.finalize()
+    from dem_jax.data import LeRobotDataset
+    assert LeRobotDataset(tmp_path).num_episodes == 1
+
+
 def _corrupt(step_dir: Path, offset: int = 200, n: int = 64):
     """Flip n bytes of the largest file of a checkpoint's params (the array data)."""
     f = max((p for p in (step_dir / "params").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)

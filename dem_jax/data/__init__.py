@@ -1,7 +1,9 @@
-"""Demonstration datasets: LeRobot v2.1 writer / reader, Kitchen-Demos layout, loader, statistics.
+"""Demonstration datasets: LeRobot v3.0 / v2.1 writer and reader, Kitchen-Demos layout, loader, statistics.
 
-* :mod:`~dem_jax.data.writer` — ``DatasetWriter`` / ``EpisodeRecorder`` (crash-safe, resumable).
-* :mod:`~dem_jax.data.lerobot` — ``LeRobotDataset`` reader of the per-episode parquet + mp4 layout.
+* :mod:`~dem_jax.data.writer` — ``DatasetWriter`` / ``EpisodeRecorder`` (crash-safe, resumable; v3.0 by default,
+  its staging and flushes in :mod:`~dem_jax.data.writer_v3`).
+* :mod:`~dem_jax.data.lerobot` — ``LeRobotDataset`` reader of both layouts (v2.1 per-episode files; v3.0, many
+  episodes per file: :mod:`~dem_jax.data.lerobot_v3`), whoever wrote them (lerobot itself included).
 * :mod:`~dem_jax.data.kitchen_demos` — modality.json layout (NVIDIA Kitchen-Demos), ``open_dataset``.
 * :mod:`~dem_jax.data.loader` — ``DataLoader`` yielding numpy training batches.
 * :mod:`~dem_jax.data.stats` — normalisation statistics (meta/stats.json).

@@ -19,6 +19,7 @@ from pathlib import Path
 from dem_jax.argtypes import float_at_least, int_at_least
 from dem_jax.data.loader import DataLoader
 from dem_jax.data.synthetic import make_synthetic_dataset
+from dem_jax.data.video import auto_pix_fmt
 
 
 def bench(root: Path, size: int, workers: int, batch: int, horizon: int, epochs: float,
@@ -49,7 +50,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--epochs", type=float_at_least(0.0, strict=True), default=1.0)
     p.add_argument("--shard-episodes", type=int_at_least(1), default=None, help="default: sized by cache_gb")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
-                   help="auto: what envs.collect writes (yuv444p below 128 px, else yuv420p)")
+                   help="auto: what envs.collect writes (yuv420p)")
     return p.parse_args(argv)
 
 
@@ -57,8 +58,7 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        pix_fmt = args.pix_fmt if args.pix_fmt != "auto" else ("yuv444p" if args.size < 128
-                                                               else "yuv420p")
+        pix_fmt = args.pix_fmt if args.pix_fmt != "auto" else auto_pix_fmt(args.size)
         make_synthetic_dataset(Path(tmp) / "ds", args.episodes, (args.length, args.length), args.size,
                                pix_fmt=pix_fmt)
         write_s = time.perf_counter() - t0

@@ -106,6 +106,10 @@ class KitchenDemosDataset(LeRobotDataset):
                                field=block)
         return source, np.asarray(index)
 
+    def vector_dims(self) -> tuple[int, int]:
+        """(16, 12): the canonical layouts ``read_lowdim`` assembles."""
+        return tuple(len(idx) for _, idx in self._select.values())
+
     def camera_key(self, camera: str) -> str:
         """Video feature name of ``camera`` (a modality "video" name or a full feature key)."""
         ent = self.modality.get("video", {}).get(camera)

@@ -17,7 +17,7 @@ A batch (numpy)::
     action_mask  bool    [B, H]           False where t+h is past the episode end
     task_index   int32   [B]              index into ``loader.instructions``
     instruction  list[str] (B)            the episode's instruction
-    task_name    list[str] (B)            the episode's task (episodes.jsonl "task_name" if present)
+    task_name    list[str] (B)            the episode's task (its episode row's "task_name" if present)
     episode_index int32  [B]              index into ``loader.episodes``
     frame_index  int32   [B]              t
 """
@@ -47,7 +47,8 @@ class DataLoader:
         shard_episodes: episodes per shard (more = better mixed batches, more memory); None sizes
             shards so that the decoded current + ``prefetch`` shards take about ``cache_gb`` GB.
         prefetch: shards decoded ahead of the current one.
-    Raises DatasetError for missing files, an empty dataset, unknown cameras.
+    Raises DatasetError (one line, naming file and field) for missing files or features, an empty dataset, unknown
+    cameras, a state / action that is not 16- / 12-D.
     """
 
     def __init__(self, datasets, batch_size: int, horizon: int = 16, image_size: int | None = None,
@@ -63,6 +64,12 @@ class DataLoader:
         self.batch_size, self.horizon, self.seed = batch_size, horizon, int(seed)
         self.prefetch = max(0, prefetch)
         self.cameras = list(cameras)
+        for d in self.datasets:   # e.g. a dataset lerobot wrote for another robot, without a meta/modality.json
+            for key, got, want in zip((STATE_KEY, ACTION_KEY), d.vector_dims(), (16, 12)):
+                if got != want:
+                    raise DatasetError(d.root / "meta/info.json", f"{got} dims, the loader needs {want} (the "
+                                       "PandaOmron layout, docs/kitchen.md; a meta/modality.json can map other "
+                                       "vectors onto it)", field=key)
         self._keys = [[d.camera_key(c) for c in self.cameras] for d in self.datasets]
         sizes = {tuple(d.features[k]["shape"][:2]) for d, ks in zip(self.datasets, self._keys) for k in ks}
         if image_size is None:

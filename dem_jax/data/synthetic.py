@@ -45,14 +45,17 @@ def synthetic_episode(rng: np.random.Generator, length: int, size: int,
 def make_synthetic_dataset(root: str | os.PathLike, num_episodes: int = 4, length=(12, 20),
                            size: int = 32, seed: int = 0, tasks=("open the drawer", "close the door"),
                            dtype: str = "float32", finalize: bool = True,
-                           pix_fmt: str = "yuv420p") -> DatasetWriter:
-    """Write ``num_episodes`` synthetic episodes (lengths uniform in ``length``) to ``root``."""
+                           pix_fmt: str = "yuv420p", dataset_format: str | None = None) -> DatasetWriter:
+    """Write ``num_episodes`` synthetic episodes (lengths uniform in ``length``) to ``root`` (``dataset_format``:
+    DatasetWriter's, v3.0 by default; with ``finalize=False`` a v3.0 dataset is still flushed, without stats)."""
     rng = np.random.default_rng(seed)
-    w = DatasetWriter(root, kitchen_features(size, dtype=dtype, pix_fmt=pix_fmt))
+    w = DatasetWriter(root, kitchen_features(size, dtype=dtype, pix_fmt=pix_fmt), dataset_format=dataset_format)
     for e in range(num_episodes):
         t = int(rng.integers(length[0], length[1] + 1))
         w.add_episode(synthetic_episode(rng, t, size, dtype=np.dtype(dtype)), tasks[e % len(tasks)],
                       {"task_name": f"Task{e % len(tasks)}"})
     if finalize:
         w.finalize()
+    else:
+        w.flush()
     return w

@@ -1,4 +1,4 @@
-"""Crash-safe, resumable writer of the LeRobot v2.1 per-episode layout (see dem_jax.data.lerobot).
+"""Crash-safe, resumable writer of LeRobot datasets: v3.0 (the default) or v2.1 (``dataset_format="v2.1"``).
 
 Usage (independent of any simulator; every step is plain numpy)::
 
@@ -7,13 +7,22 @@ Usage (independent of any simulator; every step is plain numpy)::
     for t in ...: rec.add({"observation.images.robot0_agentview_left": img0, ...,
                            "observation.state": s, "action": a, "next.reward": r, "next.done": d})
     w.commit(rec, task="open the left drawer", extra={"task_name": "OpenDrawer"})  # or rec.discard()
-    w.finalize()   # meta/stats.json over all frames
+    w.finalize()   # flush (v3.0), then meta/stats.json over all frames
 
-Videos are encoded while recording (bounded memory) into ``<root>/.tmp``. ``commit`` renames the
-finished parquet/mp4 files into place, then appends the episode to meta/episodes.jsonl (the commit
-point, fsync'd). Re-opening a directory resumes it: a torn last jsonl line, and files or stats of
-episodes that never reached episodes.jsonl, are removed, so a crash never leaves a corrupt or
-duplicated episode.
+Videos are encoded while recording (bounded memory) into ``<root>/.tmp``. ``commit`` then stores the episode:
+
+* v2.1 (layout: dem_jax.data.lerobot): its parquet / mp4 files are renamed into place, then the episode is
+  appended to meta/episodes.jsonl (the commit point, fsync'd).
+* v3.0 (layout: dem_jax.data.lerobot_v3; dem_jax.data.writer_v3): its files are renamed into ``<root>/.staging``
+  and its row appended to .staging/episodes.jsonl (the commit point). ``flush`` (run by ``finalize``, and by
+  ``commit`` once the staged files reach a data or video file's size limit) joins the staged episodes into new
+  data / video files (packets copied, not re-encoded) and rewrites meta/episodes (its commit point); readers,
+  ours and lerobot's, see the flushed episodes.
+
+Re-opening a directory resumes it, in its own format: a torn last jsonl line, files of episodes that never reached
+their commit point, and files a crashed flush left are removed, so a crash never leaves a corrupt or duplicated
+episode. Both formats keep our extras: meta/modality.json, meta/embodiment.json, the episodes' extra fields (e.g.
+envs.collect's batch / world, which its resume reads), per-episode stats, and stats.json's q01 / q99.
 """
 from __future__ import annotations
 
@@ -27,13 +36,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from dem_jax.data import lerobot_v3 as v3
 from dem_jax.data import stats as stats_lib
 from dem_jax.data.errors import DatasetError
+from dem_jax.data.files import append_line, atomic_write_text, read_json, repair_jsonl
 from dem_jax.data.kitchen_demos import (ACTION_NAMES, DEFAULT_CAMERAS, EMBODIMENT, STATE_NAMES,
                                         default_modality, video_key)
-from dem_jax.data.lerobot import (ACTION_KEY, CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, STATE_KEY,
-                                  VIDEO_PATH, atomic_write_text, episode_path, read_json)
-from dem_jax.data.video import DEFAULT_CRF, Planes, VideoEncoder, video_info
+from dem_jax.data.lerobot import (ACTION_KEY, CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, FORMATS, STATE_KEY,
+                                  VIDEO_PATH, episode_path)
+from dem_jax.data.video import DEFAULT_CRF, DEFAULT_PIX_FMT, PIX_FMTS, Planes, VideoEncoder, video_info
 
 _PA = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
 _AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index",
@@ -41,8 +52,11 @@ _AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index",
 
 
 def kitchen_features(resolution: int, cameras=DEFAULT_CAMERAS, fps: float = 20.0,
-                     dtype: str = "float32", pix_fmt: str = "yuv420p") -> dict:
-    """info.json features of a kitchen dataset: cameras [S,S,3] video, 16-D state, 12-D action."""
+                     dtype: str = "float32", pix_fmt: str = DEFAULT_PIX_FMT) -> dict:
+    """info.json features of a kitchen dataset: cameras uint8 [S,S,3] video (S even), 16-D state, 12-D action."""
+    if resolution % 2 or pix_fmt not in PIX_FMTS:
+        raise ValueError(f"kitchen_features: need an even resolution and a pix_fmt of {PIX_FMTS}, got "
+                         f"{resolution} px and {pix_fmt!r} (H.264 4:2:0 chroma needs even frame sizes)")
     def scalar(dt):
         return {"dtype": dt, "shape": [1], "names": None}
     feats = {video_key(c): {"dtype": "video", "shape": [resolution, resolution, 3],
@@ -60,34 +74,18 @@ def kitchen_features(resolution: int, cameras=DEFAULT_CAMERAS, fps: float = 20.0
     return feats
 
 
-def _append_line(path: Path, row: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _repair_jsonl(path: Path) -> list[dict]:
-    """Rows of a jsonl file, truncating a torn (crash-interrupted) last line in place."""
-    if not path.is_file():
-        path.touch()
-        return []
-    text = path.read_text()
-    lines = text.split("\n")
-    rows, good = [], 0
-    for line in lines:
-        if not line.strip():
-            good += len(line) + 1
+def check_video_features(features: dict) -> None:
+    """Raises ValueError for a video feature VideoEncoder cannot write: an odd height / width (4:2:0 chroma needs
+    even sizes; VideoEncoder refuses odd ones for yuv444p as well) or an unknown pixel format."""
+    for key, f in features.items():
+        if f.get("dtype") != "video":
             continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-        good += len(line) + 1
-    if good < len(text):
-        with open(path, "r+") as f:
-            f.truncate(good)
-    return rows
+        h, w = int(f["shape"][0]), int(f["shape"][1])
+        pix_fmt = f.get("info", {}).get("video.pix_fmt", DEFAULT_PIX_FMT)
+        if h % 2 or w % 2:
+            raise ValueError(f"{key}: frame size {h}x{w} is odd; H.264 {pix_fmt} videos need even sizes")
+        if pix_fmt not in PIX_FMTS:
+            raise ValueError(f"{key}: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
 
 
 class EpisodeRecorder:
@@ -153,35 +151,53 @@ class EpisodeRecorder:
 
 
 class DatasetWriter:
-    """Create or resume a LeRobot v2.1 dataset at ``root`` (see module doc).
+    """Create or resume a LeRobot dataset at ``root`` (see module doc).
 
     Args:
         features: info.json features (e.g. ``kitchen_features(64)``); on resume must equal the
             stored ones (else DatasetError); may be None to resume with the stored ones.
-        kitchen: also write meta/modality.json + meta/embodiment.json (Kitchen-Demos layout).
+        fps: frames per second (of a new dataset). robot_type: info.json's robot_type (of a new dataset).
         crf / preset: libx264's constant rate factor and speed preset (dem_jax.data.video.PRESETS) of the videos.
+        kitchen: also write meta/modality.json + meta/embodiment.json (Kitchen-Demos layout).
         encoders: a :class:`dem_jax.data.encoder_procs.EncoderProcesses` whose processes run the recorders' video
             encoders (the same files; the recording thread only copies each frame); None: encoded in that thread.
+        dataset_format: "v3.0" or "v2.1"; None: the existing dataset's, "v3.0" for a new one. A format other than
+            an existing dataset's is refused (DatasetError).
+        data_files_size_in_mb / video_files_size_in_mb: v3.0 file size limits of a new dataset (lerobot's 100 / 200).
+    Raises ValueError for a video feature with an odd frame size or an unknown pix_fmt.
     """
 
     def __init__(self, root: str | os.PathLike, features: dict | None = None, fps: float = 20.0,
                  robot_type: str = "PandaOmron", crf: int = DEFAULT_CRF, kitchen: bool = True,
-                 preset: str = "veryfast", encoders=None):
+                 preset: str = "veryfast", encoders=None, dataset_format: str | None = None,
+                 data_files_size_in_mb: int = v3.DATA_FILE_MB, video_files_size_in_mb: int = v3.VIDEO_FILE_MB):
         self.root, self.crf, self.preset, self.encoders = Path(root), crf, preset, encoders
+        if dataset_format is not None and dataset_format not in FORMATS:
+            raise ValueError(f"DatasetWriter: dataset_format must be one of {FORMATS}, got {dataset_format!r}")
         meta = self.root / "meta"
         if (meta / "info.json").is_file():
             self.info = read_json(meta / "info.json")
+            if "features" not in self.info:
+                raise DatasetError(meta / "info.json", "key missing", field="features")
             if features is not None and json.loads(json.dumps(features)) != self.info["features"]:
                 raise DatasetError(meta / "info.json", "existing dataset has different features; "
                                    "use another output directory", field="features")
+            have = v3.V30 if v3.is_v3(self.info) else CODEBASE_VERSION
+            if dataset_format not in (None, have):
+                raise DatasetError(meta / "info.json", f"existing dataset is {have}, not {dataset_format}; use "
+                                   "another output directory or its format", field="codebase_version")
         else:
             if features is None:
                 raise ValueError(f"DatasetWriter: {root} is not a dataset yet; pass features")
-            self.info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type,
-                         "total_episodes": 0, "total_frames": 0, "total_tasks": 0,
-                         "total_videos": 0, "total_chunks": 0, "chunks_size": CHUNKS_SIZE,
-                         "fps": fps, "splits": {}, "data_path": DATA_PATH,
-                         "video_path": VIDEO_PATH, "features": features}
+            check_video_features(features)
+            if (dataset_format or v3.V30) == v3.V30:
+                self.info = v3.new_info(features, fps, robot_type, data_files_size_in_mb, video_files_size_in_mb)
+            else:
+                self.info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type,
+                             "total_episodes": 0, "total_frames": 0, "total_tasks": 0,
+                             "total_videos": 0, "total_chunks": 0, "chunks_size": CHUNKS_SIZE,
+                             "fps": fps, "splits": {}, "data_path": DATA_PATH,
+                             "video_path": VIDEO_PATH, "features": features}
             meta.mkdir(parents=True, exist_ok=True)
             if kitchen:
                 cams = [k.removeprefix("observation.images.") for k, f in features.items()
@@ -189,33 +205,26 @@ class DatasetWriter:
                 atomic_write_text(meta / "modality.json", json.dumps(default_modality(cams), indent=2))
                 atomic_write_text(meta / "embodiment.json", json.dumps(EMBODIMENT, indent=2))
         self.features, self.fps = self.info["features"], float(self.info["fps"])
+        self.format = v3.V30 if v3.is_v3(self.info) else CODEBASE_VERSION
         self.video_keys = [k for k, f in self.features.items() if f["dtype"] == "video"]
         self.lowdim_keys = [k for k, f in self.features.items()
                             if f["dtype"] != "video" and k not in _AUTO]
-        self._recover()
-
-    def _recover(self) -> None:
-        meta = self.root / "meta"
+        if self.format == v3.V30:
+            from dem_jax.data.writer_v3 import V3Store
+            self._store = V3Store(self)
+        else:
+            self._store = _V21Store(self)
         shutil.rmtree(self.root / ".tmp", ignore_errors=True)
-        self.episodes = _repair_jsonl(meta / "episodes.jsonl")
-        self.tasks = {r["task"]: int(r["task_index"]) for r in _repair_jsonl(meta / "tasks.jsonl")}
+        self.episodes, self.tasks = self._store.recover()
         n = len(self.episodes)
         if [int(r["episode_index"]) for r in self.episodes] != list(range(n)):
-            raise DatasetError(meta / "episodes.jsonl", "episode indices are not 0..N-1",
-                               field="episode_index")
-        stats_rows = _repair_jsonl(meta / "episodes_stats.jsonl")
-        if len(stats_rows) != n:
-            kept = [r for r in stats_rows if int(r["episode_index"]) < n]
-            atomic_write_text(meta / "episodes_stats.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
-        for path in list((self.root / "data").glob("chunk-*/episode_*.parquet")) + \
-                list((self.root / "videos").glob("chunk-*/*/episode_*.mp4")):
-            if int(path.stem.split("_")[1]) >= n:
-                path.unlink()
+            raise DatasetError(self._store.episodes_file, "episode indices are not 0..N-1", field="episode_index")
         self.total_frames = sum(int(r["length"]) for r in self.episodes)
         self._write_info()
 
     @property
     def num_episodes(self) -> int:
+        """Episodes committed (v3.0: flushed or still staged)."""
         return len(self.episodes)
 
     def recorder(self) -> EpisodeRecorder:
@@ -224,14 +233,13 @@ class DatasetWriter:
     def _task_index(self, text: str) -> int:
         if text not in self.tasks:
             self.tasks[text] = len(self.tasks)
-            _append_line(self.root / "meta" / "tasks.jsonl",
-                         {"task_index": self.tasks[text], "task": text})
+            self._store.add_task(text, self.tasks[text])
         return self.tasks[text]
 
     def commit(self, rec: EpisodeRecorder, task: str, extra: dict | None = None) -> int:
         """Write the recorded episode with instruction ``task``; returns its episode_index.
 
-        ``extra`` (json-able) is stored in its episodes.jsonl row; ``extra["task_name"]`` also fills
+        ``extra`` (json-able) is stored in its episode row; ``extra["task_name"]`` also fills
         the annotation.human.task_name column. Raises ValueError for an empty episode or NaN/inf.
         """
         if rec.length == 0:
@@ -268,26 +276,16 @@ class DatasetWriter:
             else:
                 fields[k] = pa.FixedSizeListArray.from_arrays(
                     pa.array(v.reshape(-1), type=_PA[f["dtype"]]), int(f["shape"][0]))
-        tmp_parquet = rec.tmp / "data.parquet"
-        pq.write_table(pa.table(fields), tmp_parquet)
+        pq.write_table(pa.table(fields), rec.tmp / "data.parquet")
         videos = rec.close_videos()
-        for k, src in videos.items():
-            dst = episode_path(self.root, self.info, e, k)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, dst)
-        dst = episode_path(self.root, self.info, e)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(tmp_parquet, dst)
         ep_stats = {k: stats_lib.episode_stats(cols[k]) for k in (STATE_KEY, ACTION_KEY) if k in cols}
         for k, frames in rec.image_stats.items():
             ep_stats[k] = stats_lib.image_stats(np.stack(frames))
-        shutil.rmtree(rec.tmp, ignore_errors=True)
-        meta = self.root / "meta"
-        _append_line(meta / "episodes_stats.jsonl", {"episode_index": e, "stats": ep_stats})
-        _append_line(meta / "episodes.jsonl", row)
+        self._store.store(row, rec.tmp / "data.parquet", videos, ep_stats, rec.tmp)
         self.episodes.append(row)
         self.total_frames += t
         self._write_info()
+        self._store.after_commit()
         return e
 
     def add_episode(self, frames: dict[str, np.ndarray], task: str, extra: dict | None = None) -> int:
@@ -305,19 +303,84 @@ class DatasetWriter:
         return self.commit(rec, task, extra)
 
     def _write_info(self) -> None:
-        n = self.num_episodes
-        self.info.update(total_episodes=n, total_frames=self.total_frames, total_tasks=len(self.tasks),
-                         total_videos=n * len(self.video_keys),
-                         total_chunks=(n + CHUNKS_SIZE - 1) // CHUNKS_SIZE,
-                         splits={"train": f"0:{n}"} if n else {})
+        self.info.update(self._store.info_fields())
         atomic_write_text(self.root / "meta" / "info.json", json.dumps(self.info, indent=2))
 
+    def flush(self) -> None:
+        """v3.0: join the staged episodes into the dataset's files (readers see them from then on); v2.1: nothing."""
+        self._store.flush()
+
     def finalize(self) -> dict:
-        """Compute meta/stats.json over all frames of all episodes (validating them); returns it."""
+        """Flush, then compute meta/stats.json over all frames of all episodes (validating them); returns it.
+
+        States and actions get mean / std / min / max / q01 / q99 / count / constant over every frame; each camera
+        gets lerobot's per-channel image stats (values in [0, 1], shape [3, 1, 1]) pooled from the episodes'
+        (every 10th frame, 4x subsampled), which lerobot's policies normalise images with.
+        """
         from dem_jax.data.kitchen_demos import open_dataset
+        self.flush()
         tmp = self.root / ".tmp"
         if tmp.is_dir() and not any(tmp.iterdir()):
             tmp.rmdir()
         stats = stats_lib.dataset_stats(open_dataset(self.root))
+        per_episode = self._store.episode_stats()
+        for key in self.video_keys:
+            parts = [{s: np.asarray(v, np.float64) for s, v in st[key].items()} for st in per_episode if key in st]
+            if parts:
+                stats[key] = {s: v for s, v in stats_lib.merge_stats(parts).items() if s != "constant"}
         stats_lib.write_stats(self.root, stats)
         return stats
+
+
+class _V21Store:
+    """The v2.1 side of a DatasetWriter: per-episode files in place, meta/episodes.jsonl the commit point."""
+
+    def __init__(self, w: DatasetWriter):
+        self.w, self.meta = w, w.root / "meta"
+        self.episodes_file = self.meta / "episodes.jsonl"
+
+    def recover(self) -> tuple[list[dict], dict[str, int]]:
+        episodes = repair_jsonl(self.episodes_file)
+        tasks = {r["task"]: int(r["task_index"]) for r in repair_jsonl(self.meta / "tasks.jsonl")}
+        n = len(episodes)
+        stats_rows = repair_jsonl(self.meta / "episodes_stats.jsonl")
+        if len(stats_rows) != n:
+            kept = [r for r in stats_rows if int(r["episode_index"]) < n]
+            atomic_write_text(self.meta / "episodes_stats.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+        root = self.w.root
+        for path in list((root / "data").glob("chunk-*/episode_*.parquet")) + \
+                list((root / "videos").glob("chunk-*/*/episode_*.mp4")):
+            if int(path.stem.split("_")[1]) >= n:
+                path.unlink()
+        return episodes, tasks
+
+    def add_task(self, text: str, index: int) -> None:
+        append_line(self.meta / "tasks.jsonl", {"task_index": index, "task": text})
+
+    def store(self, row: dict, parquet: Path, videos: dict[str, Path], ep_stats: dict, tmp: Path) -> None:
+        e, w = int(row["episode_index"]), self.w
+        for k, src in videos.items():
+            dst = episode_path(w.root, w.info, e, k)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
+        dst = episode_path(w.root, w.info, e)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(parquet, dst)
+        shutil.rmtree(tmp, ignore_errors=True)
+        append_line(self.meta / "episodes_stats.jsonl", {"episode_index": e, "stats": ep_stats})
+        append_line(self.episodes_file, row)
+
+    def after_commit(self) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def info_fields(self) -> dict:
+        n = self.w.num_episodes
+        return dict(total_episodes=n, total_frames=self.w.total_frames, total_tasks=len(self.w.tasks),
+                    total_videos=n * len(self.w.video_keys), total_chunks=(n + CHUNKS_SIZE - 1) // CHUNKS_SIZE,
+                    splits={"train": f"0:{n}"} if n else {})
+
+    def episode_stats(self) -> list[dict]:
+        return [r["stats"] for r in repair_jsonl(self.meta / "episodes_stats.jsonl")]

@@ -78,18 +78,11 @@ def _lerobot(config, per_process_batch: int, workdir=None):
 
 
 def recorded_episodes(root: Path) -> int:
-    """Episodes a dataset at ``root`` holds (whole JSON lines of meta/episodes.jsonl: a line torn by a crash does
-    not count, so the collection is resumed; 0 when the file is absent or unreadable)."""
-    def whole(line: str) -> bool:
-        try:
-            return isinstance(json.loads(line), dict)
-        except ValueError:
-            return False
-    try:
-        return sum(1 for line in (Path(root) / "meta" / "episodes.jsonl").read_text().splitlines()
-                   if line.strip() and whole(line))
-    except OSError:
-        return 0
+    """Episodes a dataset at ``root`` holds for a reader (v2.1: whole JSON lines of meta/episodes.jsonl, a line
+    torn by a crash does not count; v3.0: the flushed episodes, not those still staged), so an interrupted
+    collection is resumed (which flushes); 0 when absent or unreadable (dem_jax.data.lerobot.readable_episodes)."""
+    from dem_jax.data.lerobot import readable_episodes
+    return readable_episodes(root)
 
 
 def kitchen_provenance(dirs) -> dict:
