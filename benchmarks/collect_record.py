@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from dem_jax.data import collect_loop, video, writer
+from dem_jax.data.lerobot import FORMATS
 from envs.argtypes import int_at_least
 from envs.paraphrases import load_paraphrases
 
@@ -70,6 +71,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "1: one world after another)")
     p.add_argument("--preset", default="veryfast", choices=video.PRESETS,
                    help="libx264 speed preset (dem_jax.data.collect --preset)")
+    p.add_argument("--format", default="v3.0", choices=FORMATS,
+                   help="dataset format (dem_jax.data.collect --format; v3.0 adds the flush that joins the batch's files)")
     a = p.parse_args(argv)
     if a.resolution % 2:
         p.error(f"--resolution must be even (H.264 4:2:0), got {a.resolution}")
@@ -86,13 +89,14 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     summaries = collect_loop.collect_env(tasks, FrameEnv(n, a.resolution, a.tasks), act,
                                          tempfile.mkdtemp(prefix="collect_record_"), a.worlds, a.resolution,
-                                         mixed=True, progress=False, encode_pool=pool, preset=a.preset)
+                                         mixed=True, progress=False, encode_pool=pool, preset=a.preset,
+                                         dataset_format=a.format)
     wall = time.perf_counter() - t0
     if pool is not None:
         pool.shutdown()
     frames = a.tasks * frames_recorded(a.worlds, a.worlds)
     print(f"{a.tasks} task(s) x {a.worlds} worlds at {a.resolution}^2, encoder threads {a.encoder_threads}, "
-          f"encode threads {a.encode_threads}, preset {a.preset}: "
+          f"encode threads {a.encode_threads}, preset {a.preset}, {a.format}: "
           f"wall {wall:.1f} s, {frames} frames, {1e3 * wall / frames:.2f} ms per frame of wall time; "
           f"record_s {summaries[0]['record_s']}, sim_s {summaries[0]['sim_s']}")
 

@@ -70,7 +70,9 @@ def collect_one(task, env, act, out, episodes, resolution, **kw):
 
 
 def _episodes(root):
-    return [json.loads(line) for line in (root / "meta/episodes.jsonl").read_text().splitlines()]
+    """The committed episode rows of a dataset, either format (v3.0: flushed and still staged)."""
+    from dem_jax.data.writer import DatasetWriter
+    return DatasetWriter(root).episodes
 
 
 def test_collect_keeps_successes_and_resumes_without_duplicates(tmp_path):
@@ -276,7 +278,7 @@ def test_an_encode_pool_writes_the_same_files(tmp_path):
 
     def files(root):
         return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-                if p.is_file() and p.suffix in (".mp4", ".parquet", ".jsonl")}
+                if p.is_file() and p.suffix in (".mp4", ".parquet", ".jsonl") and p.name != "stats.json"}
 
     collect_one("OpenDrawer", FakeEnv(num_worlds=6), fake_act, tmp_path / "serial", episodes=8,
                          resolution=16, progress=False)
@@ -285,7 +287,8 @@ def test_an_encode_pool_writes_the_same_files(tmp_path):
                         resolution=16, progress=False, encode_pool=pool)
     assert s["episodes"] == 8
     serial = files(tmp_path / "serial" / "OpenDrawer")
-    assert sum(k.endswith(".mp4") for k in serial) == 16
+    batches = len({r["batch"] for r in _episodes(tmp_path / "serial" / "OpenDrawer")})
+    assert batches == 2 and sum(k.endswith(".mp4") for k in serial) == 2 * batches   # v3.0: a file per batch
     other = files(tmp_path / "pool" / "OpenDrawer")
     assert serial.keys() == other.keys() and [k for k in serial if serial[k] != other[k]] == []
 
@@ -299,7 +302,7 @@ def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatc
         assert collect.main(["--tasks", "OpenDrawer", "--episodes", "2", "--out", str(tmp_path / preset),
                              "--resolution", "16", "--num-worlds", "4", "--preset", preset, "--per-task"]) == 0
         videos = sorted((tmp_path / preset / "OpenDrawer").rglob("*.mp4"))
-        assert len(videos) == 4
+        assert len(videos) == 2   # v3.0: one file per camera
         want = b"cabac=0" if preset == "ultrafast" else b"cabac=1"
         assert all(want in v.read_bytes() for v in videos), preset
     with pytest.raises(SystemExit):

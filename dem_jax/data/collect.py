@@ -1,4 +1,4 @@
-"""Collect scripted-expert demonstrations into LeRobot datasets (one dataset per task).
+"""Collect scripted-expert demonstrations into LeRobot datasets (one dataset per task; v3.0, or --format v2.1).
 
     python -m dem_jax.data.collect --tasks all --episodes 500 --out data/kitchen --resolution 64 --num-worlds 64
 
@@ -31,6 +31,7 @@ from pathlib import Path
 
 from envs.argtypes import float_at_least, int_at_least, parsed_tasks
 from dem_jax.data.collect_loop import GIVE_UP, GaveUp, collect_env
+from dem_jax.data.lerobot import FORMATS
 from dem_jax.data.video import PRESETS
 
 
@@ -38,7 +39,7 @@ def collect(tasks: list[str], out: str | Path, *, episodes: int, resolution: int
             mixed: bool = True, seed: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
             max_batches: int | None = None, max_minutes: float | None = None, patience: float = 2.0,
             give_up: int = GIVE_UP, encode_threads: int = 0, progress: bool = True,
-            stop: threading.Event | None = None) -> list[dict]:
+            stop: threading.Event | None = None, dataset_format: str | None = None) -> list[dict]:
     """Collect ``episodes`` demonstrations of each of ``tasks`` (names in ``envs.TASKS``) into ``<out>/<Task>``.
 
     ``mixed``: one env over all tasks with ``num_worlds`` worlds in all (else one env per task, ``num_worlds``
@@ -60,7 +61,7 @@ def collect(tasks: list[str], out: str | Path, *, episodes: int, resolution: int
     n_encode = encode_threads or os.cpu_count() or 1
     pool = ThreadPoolExecutor(max_workers=n_encode, thread_name_prefix="encode") if n_encode > 1 else None
     kw = dict(seed=seed, crf=crf, pix_fmt=pix_fmt, preset=preset, max_batches=max_batches, progress=progress,
-              patience=patience, stop=stop, encode_pool=pool, give_up=give_up)
+              patience=patience, stop=stop, encode_pool=pool, give_up=give_up, dataset_format=dataset_format)
     summaries = []
     try:
         if timer is not None:
@@ -104,8 +105,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="libx264 speed preset: ultrafast records a 256^2 render in 35-50%% less host time and "
                         "decodes faster, in ~1.9x the bytes (docs/data.md)")
     p.add_argument("--pix-fmt", default="auto", choices=("auto", "yuv420p", "yuv444p"),
-                   help="auto: yuv444p below 128 px (chroma subsampling costs small renders "
-                        "~5 dB PSNR), else yuv420p (the Kitchen-Demos format; 2x faster decode)")
+                   help="auto: yuv420p (H.264 High: browsers and every LeRobot decoder play it); yuv444p keeps more "
+                        "chroma at small sizes but browsers often cannot play it (docs/data.md)")
+    p.add_argument("--format", default=None, choices=FORMATS,
+                   help="LeRobot dataset format of new datasets (default v3.0, what lerobot>=0.4 reads; an existing "
+                        "dataset is resumed in its own format)")
     p.add_argument("--max-batches", type=int_at_least(1), default=None, help="stop each env after N batches")
     p.add_argument("--max-minutes", type=float_at_least(0.0, strict=True), default=None,
                    help="start no new batch after this many minutes (the batch in flight finishes and the "
@@ -133,7 +137,7 @@ def main(argv=None) -> int:
                             num_worlds=args.num_worlds, mixed=not args.per_task, seed=args.seed, crf=args.crf,
                             pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
                             max_minutes=args.max_minutes, patience=args.patience, give_up=args.give_up,
-                            encode_threads=args.encode_threads, stop=timed_out)
+                            encode_threads=args.encode_threads, stop=timed_out, dataset_format=args.format)
     except GaveUp as e:
         print(f"dem_jax.data.collect: {e}", file=sys.stderr)
         return 1

@@ -20,6 +20,7 @@ from pathlib import Path
 from dem_jax.data.errors import DatasetError
 from dem_jax.data.lerobot import atomic_write_text, read_json
 from dem_jax.data.recording import record_batch
+from dem_jax.data.video import auto_pix_fmt
 from dem_jax.data.writer import DatasetWriter, kitchen_features
 
 MIXED_STREAM = 1 << 20   # jax.random.fold_in(PRNGKey(seed), MIXED_STREAM): the mixed batches' keys (task ids < it)
@@ -28,11 +29,6 @@ GIVE_UP = 200   # --give-up's default: a task's episodes in a row without one ke
 
 class GaveUp(RuntimeError):
     """A task rolled out ``give_up`` episodes in a row and kept none (its expert does not solve it here)."""
-
-
-def auto_pix_fmt(resolution: int) -> str:
-    """yuv444p below 128 px (4:2:0 chroma costs small renders ~5 dB), yuv420p from 128 px on."""
-    return "yuv444p" if resolution < 128 else "yuv420p"
 
 
 def dataset_kitchen(root: str | Path) -> str | None:
@@ -55,11 +51,12 @@ def _check_kitchen(state_path: Path, recorded: str | None, kitchen: str | None, 
           file=sys.stderr)
 
 
-def open_dataset(root: Path, env, features: dict, fps: float, crf: int, preset: str,
-                 episodes: int) -> tuple[DatasetWriter, Path, int, int, str | None]:
+def open_dataset(root: Path, env, features: dict, fps: float, crf: int, preset: str, episodes: int,
+                 dataset_format: str | None = None) -> tuple[DatasetWriter, Path, int, int, str | None]:
     """A task's dataset at ``root``, opened (resumed) for collecting ``episodes``: (writer, its meta/collect.json,
-    the next batch number, the worlds rolled out so far, the env's kitchen fingerprint or None)."""
-    writer = DatasetWriter(root, features, fps=fps, crf=crf, preset=preset)
+    the next batch number, the worlds rolled out so far, the env's kitchen fingerprint or None). ``dataset_format``:
+    a new dataset's LeRobot format (None: v3.0; an existing one resumes in its own)."""
+    writer = DatasetWriter(root, features, fps=fps, crf=crf, preset=preset, dataset_format=dataset_format)
     state_path = root / "meta" / "collect.json"
     saved = read_json(state_path) if state_path.is_file() else {}
     next_batch = max([int(saved.get("next_batch", 0))] +
@@ -72,7 +69,9 @@ def open_dataset(root: Path, env, features: dict, fps: float, crf: int, preset: 
 
 
 def save_progress(state_path: Path, next_batch: int, worlds: int, writer: DatasetWriter, kitchen: str | None) -> None:
-    """meta/collect.json after a batch: the next batch number, worlds rolled out, episodes, kitchen."""
+    """After a batch: the writer's staged episodes flushed (v3.0: readers see the finished batches), then
+    meta/collect.json: the next batch number, worlds rolled out, episodes, kitchen."""
+    writer.flush()
     atomic_write_text(state_path, json.dumps({"next_batch": next_batch, "worlds": worlds,
                                               "episodes": writer.num_episodes, "kitchen": kitchen}))
 
@@ -101,14 +100,16 @@ def _progress(total: int, initial: int, desc: str):
 def collect_env(tasks: list[str], env, act, out: str | Path, episodes: int, resolution: int, *, mixed: bool,
                 seed: int = 0, task_id: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
                 max_batches: int | None = None, progress: bool = True, patience: float = 2.0,
-                stop: threading.Event | None = None, encode_pool=None, give_up: int = GIVE_UP) -> list[dict]:
+                stop: threading.Event | None = None, encode_pool=None, give_up: int = GIVE_UP,
+                dataset_format: str | None = None) -> list[dict]:
     """Collect ``tasks`` (the env's tasks, in its order) into ``<out>/<task>`` until each holds ``episodes``.
 
     Args:
         env: a mixed env over ``tasks`` (``mixed=True``) or one task's env (``tasks`` of length 1).
         act: its expert, ``act(state, key) -> [N, 12]`` (jitted by the caller).
         task_id: the per-task form's key stream (the task's index in ``envs.TASKS``); unused when mixed.
-        crf / pix_fmt / preset: the videos' H.264 settings (``pix_fmt`` "auto": :func:`auto_pix_fmt`).
+        crf / pix_fmt / preset: the videos' H.264 settings (``pix_fmt`` "auto": yuv420p, ``video.auto_pix_fmt``);
+        dataset_format: new datasets' LeRobot format (None: v3.0), :func:`open_dataset`'s.
         max_batches: stop after this many batches; ``stop`` (an event set by a timer or signal): after the batch
             in flight. ``patience``, ``encode_pool``: :func:`record_batch`'s; ``give_up``: :func:`check_give_up`'s.
     Returns one summary per task {"task", "episodes", "new_episodes", "worlds", "seconds", "episodes_per_min",
@@ -123,7 +124,7 @@ def collect_env(tasks: list[str], env, act, out: str | Path, episodes: int, reso
         pix_fmt = auto_pix_fmt(resolution)
     fps = 1.0 / float(getattr(env, "control_dt", 0.05))
     feats = kitchen_features(resolution, fps=fps, pix_fmt=pix_fmt)
-    opened = {t: open_dataset(Path(out) / t, env, feats, fps, crf, preset, episodes) for t in tasks}
+    opened = {t: open_dataset(Path(out) / t, env, feats, fps, crf, preset, episodes, dataset_format) for t in tasks}
     writers = {t: o[0] for t, o in opened.items()}
     next_batch = max(o[2] for o in opened.values())   # the batch counter a mixed env's tasks share
     worlds = {t: o[3] for t, o in opened.items()}
