@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 from fractions import Fraction
-from typing import NamedTuple
 
 import av
 import numpy as np
@@ -41,19 +40,6 @@ _TO_RGB = {"yuv420p": Interpolation.FAST_BILINEAR}
 _TO_RGB_DEFAULT = Interpolation.BILINEAR | _sws_flag("FULL_CHR_H_INT", 0x2000)
 
 
-class Planes(NamedTuple):
-    """One frame already converted by :func:`rgb_to_planes` (``planes``) with its RGB thumbnail ``frame[::4, ::4]``
-    (``thumb``, uint8 [ceil(H/4), ceil(W/4), 3], for a dataset's image statistics): what ``EpisodeRecorder.add``
-    takes in place of an RGB frame when the conversion ran on the device."""
-    planes: np.ndarray
-    thumb: np.ndarray
-
-
-def planes_shape(height: int, width: int, pix_fmt: str) -> tuple[int, ...]:
-    """The array shape of one frame's planes as PyAV's ``VideoFrame.from_ndarray`` takes them for ``pix_fmt``."""
-    return (height * 3 // 2, width) if pix_fmt == "yuv420p" else (3, height, width)
-
-
 def auto_pix_fmt(resolution: int) -> str:
     """The pixel format of the collector's "auto": ``DEFAULT_PIX_FMT`` (yuv420p) at every size. Raises ValueError
     for an odd ``resolution`` (4:2:0 needs even frame sizes), before any env is built or frame rendered."""
@@ -72,46 +58,10 @@ def check_encoder_args(height: int, width: int, preset: str, pix_fmt: str) -> No
         raise ValueError(f"VideoEncoder: H and W must be even, got {height}x{width}")
 
 
-def check_frame(frame: np.ndarray, shape: tuple[int, int, int], pix_fmt: str, planes: bool) -> None:
-    """Raises ValueError unless ``frame`` is what an encoder of RGB ``shape`` [H, W, 3] takes: a uint8 RGB frame
-    of that shape, or (``planes``) the uint8 ``pix_fmt`` planes of one (:func:`planes_shape`)."""
-    if planes:
-        want = planes_shape(shape[0], shape[1], pix_fmt)
-        if frame.dtype != np.uint8 or frame.shape != want:
-            raise ValueError(f"VideoEncoder: {pix_fmt} planes must be uint8 {list(want)}, got "
-                             f"{frame.dtype} {list(frame.shape)}")
-    elif frame.dtype != np.uint8 or frame.shape != tuple(shape):
+def check_frame(frame: np.ndarray, shape: tuple[int, int, int]) -> None:
+    """Raises ValueError unless ``frame`` is a uint8 RGB frame of ``shape`` [H, W, 3]."""
+    if frame.dtype != np.uint8 or frame.shape != tuple(shape):
         raise ValueError(f"VideoEncoder: frame must be uint8 {list(shape)}, got {frame.dtype} {list(frame.shape)}")
-
-
-def rgb_to_planes(images, pix_fmt: str = "yuv420p"):
-    """uint8 RGB [..., H, W, 3] -> the planes libx264 encodes (a jax.numpy function: jit it to run on the device).
-
-    yuv420p: uint8 [..., H*3/2, W], the Y plane then U and V at half resolution in I420 order; yuv444p: uint8
-    [..., 3, H, W]. BT.601 limited range with 2 x 2 averaged chroma, which is libswscale's conversion in
-    :meth:`VideoEncoder.write` to within 1 (99.8 % of the values equal on a 256^2 kitchen render). H, W even.
-    """
-    import jax.numpy as jnp
-    if pix_fmt not in PIX_FMTS:
-        raise ValueError(f"rgb_to_planes: pix_fmt must be one of {PIX_FMTS}, got {pix_fmt!r}")
-    x = jnp.asarray(images).astype(jnp.float32)
-    r, g, b = x[..., 0], x[..., 1], x[..., 2]
-    y = 16.0 + (65.481 * r + 128.553 * g + 24.966 * b) / 255.0
-    cb = 128.0 + (-37.797 * r - 74.203 * g + 112.0 * b) / 255.0
-    cr = 128.0 + (112.0 * r - 93.786 * g - 18.214 * b) / 255.0
-
-    def u8(v):
-        return jnp.clip(jnp.round(v), 0, 255).astype(jnp.uint8)
-    if pix_fmt == "yuv444p":
-        return u8(jnp.stack([y, cb, cr], axis=-3))
-    *lead, h, w = y.shape
-    if h % 2 or w % 2:
-        raise ValueError(f"rgb_to_planes: yuv420p needs even H and W, got {h}x{w}")
-
-    def half(c):  # [..., H, W] -> [..., H/2 * W/2], each value the mean of a 2 x 2 block
-        return c.reshape(*lead, h // 2, 2, w // 2, 2).mean(axis=(-3, -1)).reshape(*lead, h * w // 4)
-    flat = jnp.concatenate([y.reshape(*lead, h * w), half(cb), half(cr)], axis=-1)
-    return u8(flat).reshape(*lead, h * 3 // 2, w)
 
 
 class VideoEncoder:
@@ -138,14 +88,9 @@ class VideoEncoder:
 
     def write(self, frame: np.ndarray) -> None:
         """Append one uint8 [H, W, 3] RGB frame."""
-        check_frame(frame, self.shape, self.pix_fmt, planes=False)
+        check_frame(frame, self.shape)
         self._encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24").reformat(
             format=self.pix_fmt, interpolation=_TO_YUV))
-
-    def write_planes(self, planes: np.ndarray) -> None:
-        """Append one frame given as the encoder's planes (:func:`rgb_to_planes` of an RGB frame)."""
-        check_frame(planes, self.shape, self.pix_fmt, planes=True)
-        self._encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(planes), format=self.pix_fmt))
 
     def _encode(self, vf) -> None:
         vf.pts = self.count

@@ -44,7 +44,7 @@ from dem_jax.data.kitchen_demos import (ACTION_NAMES, DEFAULT_CAMERAS, EMBODIMEN
                                         default_modality, video_key)
 from dem_jax.data.lerobot import (ACTION_KEY, CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, FORMATS, STATE_KEY,
                                   VIDEO_PATH, episode_path)
-from dem_jax.data.video import DEFAULT_CRF, DEFAULT_PIX_FMT, PIX_FMTS, Planes, VideoEncoder, video_info
+from dem_jax.data.video import DEFAULT_CRF, DEFAULT_PIX_FMT, PIX_FMTS, VideoEncoder, video_info
 
 _PA = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
 _AUTO = ("timestamp", "frame_index", "episode_index", "index", "task_index",
@@ -96,8 +96,7 @@ class EpisodeRecorder:
         self.tmp = writer.root / ".tmp" / uuid.uuid4().hex
         self.tmp.mkdir(parents=True)
         f = writer.features
-        make = writer.encoders.encoder if writer.encoders is not None else VideoEncoder
-        self._enc = {k: make(self.tmp / f"{i}.mp4", f[k]["shape"][0], f[k]["shape"][1],
+        self._enc = {k: VideoEncoder(self.tmp / f"{i}.mp4", f[k]["shape"][0], f[k]["shape"][1],
                              writer.fps, writer.crf, writer.preset, pix_fmt=f[k]["info"]["video.pix_fmt"])
                      for i, k in enumerate(writer.video_keys)}
         self._cols: dict[str, list] = {k: [] for k in writer.lowdim_keys}
@@ -108,20 +107,15 @@ class EpisodeRecorder:
         return self.length
 
     def add(self, step: dict[str, np.ndarray]) -> None:
-        """Record one control step: every video key (uint8 [H,W,3], or video.Planes), state, action (+ optional
+        """Record one control step: every video key (uint8 [H,W,3]), state, action (+ optional
         next.reward / next.done, default 0 / False). Raises ValueError on a missing key or shape."""
         for k, enc in self._enc.items():
             if k not in step:
                 raise ValueError(f"EpisodeRecorder.add: missing video '{k}'")
-            if isinstance(step[k], Planes):  # converted on the device (envs.collect)
-                enc.write_planes(np.asarray(step[k].planes))
-                thumb = step[k].thumb
-            else:
-                frame = np.asarray(step[k])
-                enc.write(frame)
-                thumb = frame[::4, ::4]
+            frame = np.asarray(step[k])
+            enc.write(frame)
             if self.length % 10 == 0:
-                self.image_stats[k].append(np.asarray(thumb))
+                self.image_stats[k].append(frame[::4, ::4])
         for k in self._cols:
             feat = self._w.features[k]
             if k in step:
@@ -159,8 +153,6 @@ class DatasetWriter:
         fps: frames per second (of a new dataset). robot_type: info.json's robot_type (of a new dataset).
         crf / preset: libx264's constant rate factor and speed preset (dem_jax.data.video.PRESETS) of the videos.
         kitchen: also write meta/modality.json + meta/embodiment.json (Kitchen-Demos layout).
-        encoders: a :class:`dem_jax.data.encoder_procs.EncoderProcesses` whose processes run the recorders' video
-            encoders (the same files; the recording thread only copies each frame); None: encoded in that thread.
         dataset_format: "v3.0" or "v2.1"; None: the existing dataset's, "v3.0" for a new one. A format other than
             an existing dataset's is refused (DatasetError).
         data_files_size_in_mb / video_files_size_in_mb: v3.0 file size limits of a new dataset (lerobot's 100 / 200).
@@ -169,9 +161,9 @@ class DatasetWriter:
 
     def __init__(self, root: str | os.PathLike, features: dict | None = None, fps: float = 20.0,
                  robot_type: str = "PandaOmron", crf: int = DEFAULT_CRF, kitchen: bool = True,
-                 preset: str = "veryfast", encoders=None, dataset_format: str | None = None,
+                 preset: str = "veryfast", dataset_format: str | None = None,
                  data_files_size_in_mb: int = v3.DATA_FILE_MB, video_files_size_in_mb: int = v3.VIDEO_FILE_MB):
-        self.root, self.crf, self.preset, self.encoders = Path(root), crf, preset, encoders
+        self.root, self.crf, self.preset = Path(root), crf, preset
         if dataset_format is not None and dataset_format not in FORMATS:
             raise ValueError(f"DatasetWriter: dataset_format must be one of {FORMATS}, got {dataset_format!r}")
         meta = self.root / "meta"
