@@ -86,6 +86,8 @@ def _tiny(c):
     c.data.generate_if_missing = True
     c.data.collect.episodes_per_task = 60
     c.data.collect.num_worlds = 40
+    c.data.collect.pix_fmt = "yuv444p"  # what the measured runs trained on (docs/learning.md); 4:2:0 costs 64^2
+    #                                     renders 9.4 dB PSNR against the clean frames the evaluation renders
     c.model.vision = "convnext_test"
     c.model.vision_dtype = "float32"   # bf16 is emulated (slow) on CPU
     c.model.language = "minilm"

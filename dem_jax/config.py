@@ -48,6 +48,8 @@ def base_config() -> ml_collections.ConfigDict:
     #                                  worlds per batch); False: one env per task, one after another
     c.data.collect.preset = "veryfast"  # libx264 speed preset of the demo videos (ultrafast: less host time per
     #                                     frame, ~1.9x the bytes)
+    c.data.collect.pix_fmt = "auto"  # demo videos' pixel format: "auto" = yuv420p (browser-safe) | "yuv444p" (full
+    #                                  chroma: 41.0 vs 31.6 dB PSNR on 64^2 kitchen renders, docs/data.md)
 
     c.model = ml_collections.ConfigDict()
     c.model.vision = "dinov3_convnext_base"   # dem_jax.vision.NAMES entry
