@@ -89,11 +89,17 @@ def test_config_mismatch_is_refused(convnext_dir):
 
 
 def test_hf_cache_layout_and_sharded_index(tmp_path, monkeypatch, convnext_dir):
+    """A hub id resolves through huggingface_hub's cache (refs/main's snapshot), offline, with shards."""
+    import socket
+
+    from huggingface_hub import constants
     spec, params, d = convnext_dir
-    snap = tmp_path / "hub" / "models--owner--net" / "snapshots" / "abc123"
+    repo = tmp_path / "hub" / "models--owner--net"
+    snap = repo / "snapshots" / "abc123"
     snap.mkdir(parents=True)
-    (tmp_path / "hub" / "models--owner--net" / "refs").mkdir()
-    (tmp_path / "hub" / "models--owner--net" / "refs" / "main").write_text("abc123")
+    (repo / "snapshots" / "newer").mkdir()            # not what refs/main names: never chosen
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("abc123")
     t = hf.read_safetensors_dir(d)
     keys = sorted(t)
     half = len(keys) // 2
@@ -102,14 +108,27 @@ def test_hf_cache_layout_and_sharded_index(tmp_path, monkeypatch, convnext_dir):
     (snap / "model.safetensors.index.json").write_text(json.dumps({"weight_map": {
         k: f"model-0000{1 + (i >= half)}-of-00002.safetensors" for i, k in enumerate(keys)}}))
     (snap / "config.json").write_text((d / "config.json").read_text())
-    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
-    assert hf.resolve_checkpoint_dir("owner/net") == snap
+
+    def no_network(*a, **k):
+        raise AssertionError("resolve_checkpoint_dir opened a connection")
+    monkeypatch.setattr(socket.socket, "connect", no_network)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))  # what $HF_HUB_CACHE sets at start-up
+    assert hf.resolve_checkpoint_dir("owner/net").resolve() == snap.resolve()
+    assert hf.resolve_checkpoint_dir("owner/net", cache_dir=tmp_path / "hub").resolve() == snap.resolve()
     back = spec.load("owner/net")
     assert jax.tree.all(jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), b), params, back))
-    with pytest.raises(hf.CheckpointError, match="not found locally"):
+    with pytest.raises(hf.CheckpointError, match="not found locally") as e:
         hf.read_safetensors_dir("owner/other")
+    assert str(tmp_path / "hub") in str(e.value)                  # names the cache it searched
+    (repo / "refs" / "main").write_text("gone")                  # refs/main names no snapshot: not found
+    with pytest.raises(hf.CheckpointError, match="not found locally"):
+        hf.resolve_checkpoint_dir("owner/net")
     with pytest.raises(hf.CheckpointError, match="neither"):
         hf.read_safetensors_dir(tmp_path / "hub")
+    with pytest.raises(hf.CheckpointError, match="neither"):
+        hf.resolve_checkpoint_dir("a/b/c")
+    with pytest.raises(hf.CheckpointError, match="nor a valid hub id"):
+        hf.resolve_checkpoint_dir("owner/bad name!")
 
 
 def test_layout_conversions():

@@ -1,8 +1,8 @@
 """Hugging Face-format checkpoints: read / write ``config.json`` + ``model.safetensors`` and map hub
 key names onto flax parameter trees strictly.
 
-Sources are a local directory or the local HF cache (``huggingface_hub`` cache layout under
-``$HF_HUB_CACHE`` / ``$HF_HOME/hub``); nothing here ever touches the network.
+Sources are a local directory or the local HF cache (found by ``huggingface_hub.snapshot_download`` with
+``local_files_only=True`` under ``$HF_HUB_CACHE`` / ``$HF_HOME/hub``); nothing here ever touches the network.
 
 A network describes its hub layout as a list of :data:`Rule` ``(hub_key, flax_path, kind)`` where
 ``kind`` is one of
@@ -35,22 +35,13 @@ class CheckpointError(ValueError):
 
 
 # ----------------------------------------------------------------------------- locating files
-def _hub_cache_dirs() -> list[Path]:
-    dirs = []
-    for var in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE"):
-        if os.environ.get(var):
-            dirs.append(Path(os.environ[var]))
-    home = os.environ.get("HF_HOME", os.path.join(os.path.expanduser("~"), ".cache", "huggingface"))
-    dirs.append(Path(home) / "hub")
-    return dirs
-
-
-def resolve_checkpoint_dir(path_or_hub_id: str | os.PathLike) -> Path:
+def resolve_checkpoint_dir(path_or_hub_id: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> Path:
     """Return a local directory holding the checkpoint files.
 
-    ``path_or_hub_id`` is a directory, or a hub id ``"owner/name"`` looked up only in the local HF cache
-    (``models--owner--name/snapshots/<rev>`` via ``refs/main``, else the newest snapshot).
-    Raises :class:`CheckpointError` naming every place searched.
+    ``path_or_hub_id`` is a directory, or a hub id ``"owner/name"`` looked up only in the local HF cache by
+    ``huggingface_hub.snapshot_download(local_files_only=True)``: the snapshot ``refs/main`` names, under
+    ``cache_dir`` (default: huggingface_hub's ``HF_HUB_CACHE``, i.e. ``$HF_HUB_CACHE`` or ``$HF_HOME/hub`` when
+    Python started). Never downloads. Raises :class:`CheckpointError` naming the cache searched.
     """
     p = Path(os.path.expanduser(str(path_or_hub_id)))
     if p.is_dir():
@@ -60,21 +51,16 @@ def resolve_checkpoint_dir(path_or_hub_id: str | os.PathLike) -> Path:
     hub_id = str(path_or_hub_id)
     if hub_id.count("/") > 1 or not hub_id or hub_id.startswith(("/", ".", "~")):
         raise CheckpointError(f"checkpoint {hub_id!r} is neither a directory nor a hub id 'owner/name'")
-    searched = []
-    for cache in _hub_cache_dirs():
-        repo = cache / ("models--" + hub_id.replace("/", "--"))
-        searched.append(str(repo))
-        snaps = repo / "snapshots"
-        if not snaps.is_dir():
-            continue
-        ref = repo / "refs" / "main"
-        if ref.is_file() and (snaps / ref.read_text().strip()).is_dir():
-            return snaps / ref.read_text().strip()
-        cands = sorted((d for d in snaps.iterdir() if d.is_dir()), key=lambda d: d.stat().st_mtime)
-        if cands:
-            return cands[-1]
-    raise CheckpointError(f"checkpoint {hub_id!r} not found locally (never downloaded); searched: "
-                          + ", ".join(searched))
+    from huggingface_hub import constants, snapshot_download
+    from huggingface_hub.errors import HFValidationError, LocalEntryNotFoundError
+    cache = Path(cache_dir if cache_dir is not None else constants.HF_HUB_CACHE).expanduser()
+    try:
+        return Path(snapshot_download(hub_id, cache_dir=cache, local_files_only=True))
+    except HFValidationError as e:
+        raise CheckpointError(f"checkpoint {hub_id!r} is neither a directory nor a valid hub id: {e}") from e
+    except LocalEntryNotFoundError as e:  # absent, or a snapshot its cached file listing calls incomplete
+        raise CheckpointError(f"checkpoint {hub_id!r} not found locally (never downloaded); searched the HF cache "
+                              f"{cache} (HF_HUB_CACHE / HF_HOME): {e}") from e
 
 
 def read_config(path_or_hub_id: str | os.PathLike) -> dict[str, Any]:
