@@ -16,6 +16,7 @@ import flax.struct
 import jax
 import jax.numpy as jp
 import numpy as np
+from jax.scipy.spatial.transform import Rotation
 from mujoco import mjx
 
 from envs import ik, kitchen_mjcf, layout, robot
@@ -109,7 +110,7 @@ class KitchenEnv:
         bpos, bmat = d.xpos[bid], d.xmat[bid]
         epos, emat = ik.ee_pose(d, ids)
         rel = bmat.T @ (epos - bpos)
-        q = ik.mat_to_quat(bmat.T @ emat)
+        q = Rotation.from_matrix(bmat.T @ emat).as_quat(scalar_first=True)   # (w, x, y, z)
         # The sign of q is chosen by the hemisphere of EE_QUAT_REF (the gripper pointing down), not by w >= 0: with
         # the gripper down w is ~0 and a w >= 0 rule flips q between consecutive frames (46 % of steps).
         q = q * jp.where(q @ EE_QUAT_REF < 0, -1.0, 1.0)
@@ -267,5 +268,5 @@ def _static_geoms(mjm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     static: on a body welded to the world whose root is not a mocap body."""
     body = mjm.geom_bodyid
     g = np.nonzero((mjm.body_weldid[body] == 0) & (mjm.body_mocapid[mjm.body_rootid[body]] == -1))[0]
-    mats = jax.vmap(ik.quat_to_mat)(jp.asarray(mjm.geom_quat[g], jp.float32))
+    mats = ik.wxyz_rotation(jp.asarray(mjm.geom_quat[g], jp.float32)).as_matrix()
     return g, mjm.geom_pos[g].astype(np.float32), np.asarray(mats, np.float32)

@@ -2,11 +2,13 @@
 
 The end-effector delta (world frame) becomes a joint-target delta by damped least squares with a
 small null-space pull toward the home posture; the result is ADDED TO THE PREVIOUS CTRL TARGETS
-(not to qpos), so that servo lag/gravity sag does not accumulate as drift.
+(not to qpos), so that servo lag/gravity sag does not accumulate as drift. Rotations (matrix <-> quaternion
+<-> axis-angle) are ``jax.scipy.spatial.transform.Rotation``'s; :func:`wxyz_rotation` reads MuJoCo's quaternion order.
 """
 from __future__ import annotations
 
 import jax.numpy as jp
+from jax.scipy.spatial.transform import Rotation
 from mujoco import mjx
 
 from envs import robot
@@ -23,45 +25,12 @@ def ee_pose(d, ids) -> tuple[jp.ndarray, jp.ndarray]:
     return d.site_xpos[sid], d.site_xmat[sid].reshape(3, 3)
 
 
-def quat_to_mat(q):
-    """Unit quaternion (w, x, y, z) -> rotation matrix [3, 3]."""
-    w, x, y, z = q
-    return jp.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+def wxyz_rotation(q) -> Rotation:
+    """MuJoCo's scalar-first unit quaternion(s) (w, x, y, z) [..., 4] as a ``Rotation``.
 
-
-def mat_to_quat(r):
-    """Rotation matrix [3, 3] -> unit quaternion (w, x, y, z), w >= 0 (branch-free, jit-safe)."""
-    t = jp.trace(r)
-    qs = jp.stack([
-        jp.array([1 + t, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
-        jp.array([r[2, 1] - r[1, 2], 1 + r[0, 0] - r[1, 1] - r[2, 2], r[0, 1] + r[1, 0],
-                  r[0, 2] + r[2, 0]]),
-        jp.array([r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 - r[0, 0] + r[1, 1] - r[2, 2],
-                  r[1, 2] + r[2, 1]]),
-        jp.array([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1],
-                  1 - r[0, 0] - r[1, 1] + r[2, 2]])])
-    diag = jp.array([t, r[0, 0], r[1, 1], r[2, 2]])
-    q = qs[jp.argmax(diag)]
-    q = q / jp.linalg.norm(q)
-    return q * jp.where(q[0] < 0, -1.0, 1.0)
-
-
-def rot_log(r):
-    """Rotation matrix -> axis-angle vector [3] (rad), stable near 0 and pi."""
-    q = mat_to_quat(r)
-    s = jp.linalg.norm(q[1:])
-    ang = 2 * jp.arctan2(s, q[0])
-    return jp.where(s > 1e-8, q[1:] / jp.maximum(s, 1e-8) * ang, 2 * q[1:])
-
-
-def rot_exp(v):
-    """Axis-angle [3] -> rotation matrix [3, 3]."""
-    ang = jp.linalg.norm(v)
-    axis = v / jp.maximum(ang, 1e-9)
-    q = jp.concatenate([jp.cos(ang / 2)[None], jp.sin(ang / 2) * axis])
-    return quat_to_mat(q)
+    ``jax.scipy.spatial.transform.Rotation`` stores scipy's scalar-last (x, y, z, w); back to MuJoCo's order:
+    ``.as_quat(scalar_first=True)``. Traces under jit / vmap."""
+    return Rotation.from_quat(jp.roll(jp.asarray(q), -1, axis=-1))
 
 
 def arm_delta(m, d, ids, dpos, drot) -> jp.ndarray:

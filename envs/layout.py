@@ -20,8 +20,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jp
 import numpy as np
+from jax.scipy.spatial.transform import Rotation
 
 from envs import appliances as ap
+from envs import ik
 from envs import kitchen_mjcf as km
 
 FIELDS = ("body_pos", "geom_rgba", "geom_size", "geom_rbound", "geom_aabb", "light_pos", "light_dir",
@@ -33,13 +35,6 @@ _PAL_BASE = np.array([
     [0.70, 0.70, 0.72], [0.72, 0.72, 0.75], [0.12, 0.12, 0.13], [0.85, 0.85, 0.85],
     [0.80, 0.25, 0.20], [0.25, 0.45, 0.80], [0.35, 0.55, 0.40]], np.float32)
 _PAL_JITTER = np.array([0.25, 0.15, 0.25, 0.3, 0.15, 0.1, 0.05, 0.15, 0.5, 0.5, 0.4], np.float32)
-
-
-def _quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, dict]:
@@ -107,10 +102,9 @@ def sample(rng: jax.Array, mjm, geom_palette: np.ndarray, ids) -> tuple[dict, di
     cam_pos = jp.asarray(mjm.cam_pos, jp.float32).at[0].add(
         jax.random.uniform(ks[8], (3,), minval=-0.02, maxval=0.02))
     axis_angle = jax.random.uniform(ks[9], (3,), minval=-0.03, maxval=0.03)  # ~1.7 deg
-    ang = jp.linalg.norm(axis_angle) + 1e-9
-    dq = jp.concatenate([jp.cos(ang / 2)[None], jp.sin(ang / 2) * axis_angle / ang])
-    cam_quat = jp.asarray(mjm.cam_quat, jp.float32)
-    cam_quat = cam_quat.at[0].set(_quat_mul(dq, cam_quat[0]))
+    cam_quat = jp.asarray(mjm.cam_quat, jp.float32)   # (w, x, y, z): the jitter applied in the world frame
+    cam_quat = cam_quat.at[0].set((Rotation.from_rotvec(axis_angle) * ik.wxyz_rotation(cam_quat[0]))
+                                  .as_quat(scalar_first=True))
 
     fields = dict(body_pos=body_pos, geom_rgba=geom_rgba, geom_size=geom_size,
                   geom_rbound=geom_rbound, geom_aabb=geom_aabb, light_pos=light_pos, light_dir=light_dir,

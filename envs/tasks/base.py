@@ -16,6 +16,7 @@ import abc
 
 import jax
 import jax.numpy as jp
+from jax.scipy.spatial.transform import Rotation
 
 from envs import appliances as ap
 from envs import ik, robot
@@ -88,7 +89,7 @@ def ee_action(ctx, d, target_pos, target_mat, close, gain=0.7, rng=None, noise=0
     pos, mat = ik.ee_pose(d, ctx.ids)
     rot_b = rz(base_yaw(ctx, d))
     dp = rot_b.T @ (target_pos - pos) * gain / POS_SCALE
-    dr = rot_b.T @ ik.rot_log(target_mat @ mat.T) * gain / ROT_SCALE
+    dr = rot_b.T @ Rotation.from_matrix(target_mat @ mat.T).as_rotvec() * gain / ROT_SCALE  # axis-angle (rad)
     if rng is not None:
         dp = dp + noise * jax.random.normal(rng, (3,))
     a = jp.zeros(12)
