@@ -1,6 +1,6 @@
 """evaluate() against the real MJX kitchen: evaluation layouts are unseen, reference policies (slow: each
 compiled MJX rollout takes ~1 min on a 2-core CPU; the default suite covers the real env through
-tests/test_envs_core.py; tests/test_evaluate_notebook.py, slow too, asserts in the notebook that its layouts come
+tests/test_envs_core.py; tests/test_evaluate_notebook.py runs the notebook, which asserts that its layouts come
 from the eval range)."""
 import numpy as np
 import pytest
