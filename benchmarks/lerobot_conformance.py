@@ -5,7 +5,7 @@ numpy, pyarrow and av, which lerobot brings); nothing is downloaded (HF_HUB_OFFL
 
     PYTHONPATH=. lerobot-venv/bin/python benchmarks/lerobot_conformance.py --dataset data/kitchen/OpenDrawer
 
-(a) ours -> lerobot: each ``--dataset`` DIR (written by our DatasetWriter, e.g. by envs.collect), and a
+(a) ours -> lerobot: each ``--dataset`` DIR (written by our DatasetWriter, e.g. by dem_jax.data.collect), and a
     synthetic dataset written here by DatasetWriter, are loaded by ``lerobot.datasets.lerobot_dataset.LeRobotDataset``
     (local root); every frame's state, action and task and every decoded camera frame are compared with our loader's.
 (b) lerobot -> ours: a dataset written with lerobot's own API (``LeRobotDataset.create``, ``add_frame``,
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dem_jax.argtypes import int_at_least
+from envs.argtypes import int_at_least
 
 CAMERAS = ("observation.images.robot0_agentview_left", "observation.images.robot0_eye_in_hand")
 

@@ -17,7 +17,7 @@ import tempfile
 
 import numpy as np
 
-from dem_jax.argtypes import int_at_least
+from envs.argtypes import int_at_least
 from dem_jax.data import video
 
 

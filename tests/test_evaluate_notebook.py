@@ -10,6 +10,8 @@ from pathlib import Path
 import nbformat
 from nbclient import NotebookClient
 
+from dem_jax.data import LeRobotDataset
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -50,7 +52,7 @@ def test_quickstart_notebook_fast_path_executes(tmp_path, capsys):
     assert sorted(p.name for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == ["10", "20"]
     data = tmp_path / "data" / "quickstart_fast"   # 2 demonstrations of the one task
     assert [p.name for p in data.iterdir()] == ["TurnOnSinkFaucet"]
-    assert (data / "TurnOnSinkFaucet" / "meta" / "episodes.jsonl").read_text().count("\n") == 2
+    assert LeRobotDataset(data / "TurnOnSinkFaucet").num_episodes == 2
     videos = tmp_path / "runs" / "quickstart" / "videos"
     assert [p.stat().st_size > 0 for p in sorted(videos.glob("TurnOnSinkFaucet_ep*.mp4"))] == [True, True]
     images = [o for o in outputs if "image/png" in o.get("data", {})]

@@ -22,7 +22,7 @@ Videos are encoded while recording (bounded memory) into ``<root>/.tmp``. ``comm
 Re-opening a directory resumes it, in its own format: a torn last jsonl line, files of episodes that never reached
 their commit point, and files a crashed flush left are removed, so a crash never leaves a corrupt or duplicated
 episode. Both formats keep our extras: meta/modality.json, meta/embodiment.json, the episodes' extra fields (e.g.
-envs.collect's batch / world, which its resume reads), per-episode stats, and stats.json's q01 / q99.
+dem_jax.data.collect's batch / world, which its resume reads), per-episode stats, and stats.json's q01 / q99.
 """
 from __future__ import annotations
 
