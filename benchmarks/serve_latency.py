@@ -3,6 +3,7 @@ the bare ``Policy.act`` of the same weights on the same machine (batch 1, after 
 
     python benchmarks/serve_latency.py                     # dem.py:tiny with random weights (64 px, MiniLM)
     python benchmarks/serve_latency.py --checkpoint runs/dem_tiny --iters 200 --json runs/serve_latency.json
+    python benchmarks/serve_latency.py --random-init dem.py --set model.language=one_hot   # the paper's sizes
 
 The server runs in a subprocess on 127.0.0.1 (a free port), the client here; ``Policy.act`` runs in this
 process (``np.asarray`` of its actions: host numpy, what the server replies). The two are timed alternately, call
@@ -34,6 +35,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     src.add_argument("--checkpoint", help="training workdir (or its checkpoints/ dir) to serve")
     src.add_argument("--random-init", metavar="CONFIG", default="dem.py:tiny",
                      help="a training config with random weights (default: dem.py:tiny)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override of the --random-init config, repeatable (passed to the server too)")
     p.add_argument("--iters", type=int_at_least(1), default=100, help="timed calls of each form")
     p.add_argument("--warmup", type=int_at_least(1), default=10, help="untimed calls first")
     p.add_argument("--max-batch", type=int_at_least(1), default=1, help="the server's --max-batch")
@@ -93,8 +96,9 @@ def main(argv=None) -> int:
         source, serve_argv = a.checkpoint, ["--checkpoint", a.checkpoint]
     else:
         from dem_jax.evaluation.checkpoint import random_init_policy
-        pol = random_init_policy(a.random_init)[1]  # seed 0: the weights the server builds too
-        source, serve_argv = f"{a.random_init} (random init)", ["--random-init", a.random_init]
+        pol = random_init_policy(a.random_init, a.set)[1]  # seed 0: the weights the server builds too
+        source = f"{a.random_init} {' '.join(a.set)} (random init)".replace("  ", " ")
+        serve_argv = ["--random-init", a.random_init] + [f"--set={kv}" for kv in a.set]
     d = pol.config["data"]
     s, k, p = int(d["image_size"]), int(d["num_cameras"]), int(d["state_dim"])
     rng = np.random.default_rng(0)

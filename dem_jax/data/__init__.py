@@ -11,11 +11,18 @@
 * :mod:`~dem_jax.data.collect` — scripted-expert demonstrations from the `envs` simulator
   (``python -m dem_jax.data.collect``; the batch loop in ``collect_loop``, the recording in ``recording``).
 """
-from dem_jax.data.errors import DatasetError
-from dem_jax.data.kitchen_demos import (DEFAULT_CAMERAS, KitchenDemosDataset, find_datasets,
-                                        open_dataset)
-from dem_jax.data.lerobot import LeRobotDataset
-from dem_jax.data.writer import DatasetWriter, EpisodeRecorder, kitchen_features
+import importlib
 
-__all__ = ["DatasetError", "DEFAULT_CAMERAS", "KitchenDemosDataset", "find_datasets", "open_dataset",
-           "LeRobotDataset", "DatasetWriter", "EpisodeRecorder", "kitchen_features"]
+#: the package's names -> the module that defines them (imported on first use: ``dem_jax.data.errors`` alone,
+#: what the checkpoint and config code read, loads neither PyAV nor pyarrow)
+_WHERE = {"DatasetError": "errors", "DEFAULT_CAMERAS": "kitchen_demos", "KitchenDemosDataset": "kitchen_demos",
+          "find_datasets": "kitchen_demos", "open_dataset": "kitchen_demos", "LeRobotDataset": "lerobot",
+          "DatasetWriter": "writer", "EpisodeRecorder": "writer", "kitchen_features": "writer"}
+__all__ = list(_WHERE)
+
+
+def __getattr__(name: str):
+    """A package-level name (or a submodule: ``from dem_jax.data import video``), imported on first use."""
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"dem_jax.data.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'dem_jax.data' has no attribute {name!r}")
