@@ -74,3 +74,15 @@ def test_the_checks_can_fail():
     assert _cycle({"a": {"b"}, "b": set()}) is None
     with pytest.raises(AssertionError):
         assert _cycle({"x": {"x"}}) is None
+
+
+def test_policy_and_server_load_no_video_table_or_simulator_libraries():
+    """A trained policy is loaded and served without PyAV, pyarrow or MuJoCo (a robot's machine may lack them):
+    the checkpoint code reads only ``dem_jax.data.errors``, and ``dem_jax.data`` imports its modules on first use."""
+    import subprocess
+    import sys
+    code = ("import sys; import dem_jax.policy, dem_jax.serve.server, dem_jax.training.checkpointing, "
+            "dem_jax.evaluation.checkpoint; from dem_jax.data import DatasetError; "
+            "print(sorted(m for m in ('av', 'pyarrow', 'mujoco') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
