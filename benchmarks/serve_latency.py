@@ -89,10 +89,8 @@ def main(argv=None) -> int:
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
     from dem_jax.serve import camera_names
     if a.checkpoint:
-        from dem_jax.evaluation.checkpoint import inference_options
         from dem_jax.policy import Policy
-        from dem_jax.training.checkpointing import restore_config
-        pol = Policy.from_checkpoint(a.checkpoint, options=inference_options(restore_config(a.checkpoint)))
+        pol = Policy.from_checkpoint(a.checkpoint)
         source, serve_argv = a.checkpoint, ["--checkpoint", a.checkpoint]
     else:
         from dem_jax.evaluation.checkpoint import random_init_policy

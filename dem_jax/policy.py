@@ -107,9 +107,8 @@ class Policy:
         """optax group labels of :attr:`params` ("vision" | "head" | "language" | "frozen")."""
         return self.model.param_labels(self.params)
 
-    def set_normalizers(self, action=None, state=None, proprio=None) -> None:
-        """Replace the action / state (alias ``proprio``) normalisers (Normalizer or ChainedNormalizer)."""
-        state = state if state is not None else proprio
+    def set_normalizers(self, action=None, state=None) -> None:
+        """Replace the action / state normalisers (Normalizer or ChainedNormalizer)."""
         d = self.config["data"]
         for name, n, dim in (("action", action, int(d["action_dim"])), ("state", state, int(d["state_dim"]))):
             if n is None:

@@ -12,24 +12,12 @@ from pathlib import Path
 from dem_jax.evaluation.policies import PolicyFn, from_policy
 
 
-def inference_options(config, compute_dtype: str | None = None):
-    """The :class:`dem_jax.policy.InferenceOptions` of an evaluation: ``compute_dtype`` (``"bfloat16"`` |
-    ``"float32"``), default the config's ``model.vision_dtype``; the fast-path defaults otherwise."""
-    from dem_jax import config as config_lib
-    from dem_jax.model import DTYPES
-    from dem_jax.policy import InferenceOptions
-    if compute_dtype is not None and compute_dtype not in DTYPES:
-        raise ValueError(f"compute_dtype must be one of {sorted(DTYPES)}, got {compute_dtype!r}")
-    return InferenceOptions(dtype=compute_dtype or config_lib.complete(config)["model"]["vision_dtype"])
-
-
 def load_policy(path: str | Path, step: int | None = None, name: str | None = None,
                 compute_dtype: str | None = None) -> PolicyFn:
-    """PolicyFn of ``<workdir>`` or ``<workdir>/checkpoints`` (latest step unless ``step``); params only."""
-    from dem_jax.policy import Policy
-    from dem_jax.training.checkpointing import restore_config
-    config = restore_config(path, step)
-    policy = Policy.from_checkpoint(path, step, options=inference_options(config, compute_dtype))
+    """PolicyFn of ``<workdir>`` or ``<workdir>/checkpoints`` (latest step unless ``step``); params only.
+    ``compute_dtype``: "bfloat16" | "float32" (default: the config's ``model.vision_dtype``)."""
+    from dem_jax.policy import InferenceOptions, Policy
+    policy = Policy.from_checkpoint(path, step, options=InferenceOptions.of_dtype(compute_dtype))
     return from_policy(policy, name=name or Path(path).name)
 
 
@@ -39,14 +27,14 @@ def random_init_policy(config_spec: str, overrides=(), seed: int = 0, name: str 
     ``overrides`` with random weights and unit normalisation (state 16-D std 1, action 12-D std 0.3). Its actions
     are those of an untrained network: use it for timing."""
     import jax
-    from dem_jax.policy import Policy
+    from dem_jax.policy import InferenceOptions, Policy
     from dem_jax.training.config_loader import load_config
     config = load_config(config_spec, list(overrides))
     d = config.data
     stats = {"state": {"mean": [0.0] * int(d.state_dim), "std": [1.0] * int(d.state_dim)},
              "action": {"mean": [0.0] * int(d.action_dim), "std": [0.3] * int(d.action_dim)}}
     policy = Policy.create(config, jax.random.PRNGKey(seed), norm_stats=stats,
-                           options=inference_options(config, compute_dtype), instructions=["open the drawer"])
+                           options=InferenceOptions.of_dtype(compute_dtype), instructions=["open the drawer"])
     return from_policy(policy, name=name or f"{config_spec} (random init)"), policy
 
 

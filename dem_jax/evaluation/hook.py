@@ -93,15 +93,14 @@ def make_training_evaluator(eval_config, config=None, norm_stats=None, task_name
         raise ValueError("make_training_evaluator needs the full training config and the model's norm_stats "
                          "(call factory(config.eval, config=config, norm_stats=model.norm_stats))")
     from dem_jax import config as config_lib
-    from dem_jax.evaluation.checkpoint import inference_options
     from dem_jax.evaluation.policies import from_policy
     from dem_jax.model import normalizers
-    from dem_jax.policy import Policy
+    from dem_jax.policy import InferenceOptions, Policy
 
     cfg = config_lib.complete(config)
     ev = config_lib.to_dict(eval_config) if eval_config is not None else {}
     instructions = list(task_names or norm_stats.get("instructions", ()))
-    policy = Policy(cfg, {}, normalizers(norm_stats), inference_options(cfg, ev.get("compute_dtype") or None),
+    policy = Policy(cfg, {}, normalizers(norm_stats), InferenceOptions.of_dtype(ev.get("compute_dtype")),
                     instructions=instructions)
     policy = from_policy(policy, name="train")
     tasks = ev.get("tasks") or list(cfg.get("data", {}).get("tasks") or ()) or "all"

@@ -20,5 +20,15 @@ class InferenceOptions:
     #                                  "per-step" row) instead of cached tokens
     nfe: int | None = None           # sampler steps (None: the config's model.num_sample_steps)
 
+    def __post_init__(self):
+        if self.dtype not in ("bfloat16", "float32"):
+            raise ValueError(f"the compute dtype (compute_dtype) must be 'bfloat16' or 'float32', got {self.dtype!r}")
+
     def replace(self, **kw) -> "InferenceOptions":
         return dataclasses.replace(self, **kw)
+
+    @classmethod
+    def of_dtype(cls, compute_dtype: str | None) -> "InferenceOptions | None":
+        """The fast-path defaults in ``compute_dtype``; None for None / "" (the policy's default: its config's
+        ``model.vision_dtype``)."""
+        return cls(dtype=compute_dtype) if compute_dtype else None

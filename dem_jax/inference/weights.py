@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from dem_jax.heads.meanflow import sample_times
 from dem_jax.heads.transformer import inference_constants
-from dem_jax.model import DTYPES, dtype  # noqa: F401  (re-exported: the compute-dtype names)
+from dem_jax.model import dtype
 from dem_jax.inference.packing import pack
 from dem_jax.inference.convnext_fold import fold_convnext
 

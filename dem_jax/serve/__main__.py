@@ -48,12 +48,10 @@ def parse_args(argv=None) -> argparse.Namespace:
 def load(a: argparse.Namespace):
     """The Policy and extra metadata of the parsed command line; a bad checkpoint / config exits with one line."""
     if a.checkpoint:
-        from dem_jax.evaluation.checkpoint import inference_options
         from dem_jax.policy import Policy
-        from dem_jax.training.checkpointing import CheckpointError, restore_config
+        from dem_jax.training.checkpointing import CheckpointError
         try:
-            config = restore_config(a.checkpoint, a.step)
-            policy = Policy.from_checkpoint(a.checkpoint, a.step, options=inference_options(config))
+            policy = Policy.from_checkpoint(a.checkpoint, a.step)
         except CheckpointError as e:
             sys.exit(f"dem_jax.serve: --checkpoint {a.checkpoint}: {e}")
         return policy, {"step": a.step}
