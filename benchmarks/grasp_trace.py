@@ -1,0 +1,153 @@
+"""Where a policy's OpenDrawer episodes fail: approach, grasp or pull. Traces the end effector against the handle bar.
+
+    python benchmarks/grasp_trace.py --checkpoint runs/dem_tiny --episodes 16 --json runs/grasp_trace.json
+    python benchmarks/grasp_trace.py --expert --episodes 16      # the scripted expert on the same kitchens
+
+The kitchens, layouts and held-out phrasings are those of ``evaluate.py``'s first batch (seed 0, the evaluation
+seed range); the policy runs chunk by chunk in a host loop (``Policy.act``, ``--replan`` actions per call) so that
+every control step can be read out. Per episode it reports the closest approach of the ee site to the bar centre
+(3-D distance and the x / y / z error there, mm; x is the pull axis), the steps spent inside the expert's grasp
+window (|x| < 6 mm, |y| < 10 mm, |z| < 25 mm: where ``envs.tasks.base.bar_grasp_action`` closes), whether the
+gripper was commanded closed (action[11] >= 0.5) inside the looser window (15 / 20 / 40 mm), whether it held the
+bar (fingers closed to 10-24 mm inside that window), the largest drawer opening (fraction of its 0.30 m range) and
+success. The failure phase: ``approach`` (never inside the loose window), ``grasp`` (inside it, never held),
+``pull`` (held, never opened to 95 %), ``success``. ``--plot``: distance to the bar over time per episode (PNG).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+import dem_jax  # noqa: F401  (XLA flags before jax starts)
+from envs.argtypes import int_at_least
+
+TIGHT = np.array([0.006, 0.010, 0.025])   # the expert's closing window |err| per axis (m)
+LOOSE = np.array([0.015, 0.020, 0.040])   # its looser window while the fingers close (m)
+BAR_GAP = (0.010, 0.024)                  # finger gap closed on the 16 mm bar (m)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="training workdir of the policy")
+    src.add_argument("--expert", action="store_true", help="trace the scripted expert instead")
+    p.add_argument("--episodes", type=int_at_least(1), default=16, help="worlds (one episode each)")
+    p.add_argument("--max-steps", type=int_at_least(1), default=300, help="control steps per episode")
+    p.add_argument("--replan", type=int_at_least(1), default=None, help="actions per policy call "
+                   "(default: the checkpoint's model.replan_every)")
+    p.add_argument("--resolution", type=int_at_least(8), default=None, help="camera px (default: the checkpoint's)")
+    p.add_argument("--json", metavar="OUT", help="write per-episode results and the per-step traces here")
+    p.add_argument("--plot", metavar="PNG", help="plot the distance to the bar over time")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+    from dem_jax.evaluation.runner import eval_instructions
+    from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET
+    from envs import ik
+    from envs.tasks import base, open_drawer
+
+    pol, replan, res = None, 1, a.resolution or 64
+    if a.checkpoint:
+        from dem_jax.policy import Policy
+        pol = Policy.from_checkpoint(a.checkpoint)
+        res = a.resolution or pol.model.image_size
+        replan = a.replan or min(max(int(pol.config["model"]["replan_every"]), 1), pol.model.chunk)
+    env = envs.make("OpenDrawer", num_worlds=a.episodes, resolution=res, seed_offset=EVAL_SEED_OFFSET,
+                    render=pol is not None)
+    ctx = env.ctx
+
+    @jax.jit
+    def probe(d):
+        def one(d):
+            pos, _ = ik.ee_pose(d, ctx.ids)
+            return pos - open_drawer.handle_pos(ctx, d), base.finger_gap(ctx, d), open_drawer.drawer_open(ctx, d)
+        return jax.vmap(one)(d)
+
+    state = env.reset(jax.random.PRNGKey(0))
+    instr = eval_instructions("OpenDrawer", env.instruction(state), 0, 0)
+    expert = envs.expert(env) if a.expert else None
+    key = jax.random.PRNGKey(1)
+    err, gap, opening, close, succ = [], [], [], [], []
+    chunk, t0 = None, time.perf_counter()
+    for t in range(a.max_steps):
+        key, k = jax.random.split(key)
+        if expert is not None:
+            act = expert.act(state, k)
+        else:
+            if t % replan == 0:
+                chunk = pol.act(np.asarray(state.obs["images"]), np.asarray(state.obs["state"]), instr, rng=k)
+            act = chunk[:, t % replan]
+        e, g, _ = probe(state.data)   # where the ee was when the action was chosen
+        err.append(np.asarray(e)), gap.append(np.asarray(g))
+        close.append(np.asarray(act[:, 11]) >= 0.5)
+        state = env.step(state, jnp.asarray(act, jnp.float32))
+        opening.append(np.asarray(probe(state.data)[2]))   # the drawer after the step
+        succ.append(np.asarray(state.metrics["success_ever"]))
+    err, gap, opening = np.stack(err, 1), np.stack(gap, 1), np.stack(opening, 1)   # [N, T, 3], [N, T], [N, T]
+    close, succ = np.stack(close, 1), np.stack(succ, 1)
+    # an episode ends at its first success (what evaluate.py counts); later steps are not read
+    end = np.where(succ.any(1), succ.argmax(1) + 1, a.max_steps)
+    rows = []
+    for i in range(a.episodes):
+        e, g, c, o = err[i, :end[i]], gap[i, :end[i]], close[i, :end[i]], opening[i, :end[i]]
+        dist = np.linalg.norm(e, axis=1)
+        j = int(dist.argmin())
+        tight = (np.abs(e) < TIGHT).all(1)
+        loose = (np.abs(e) < LOOSE).all(1)
+        held = loose & (g > BAR_GAP[0]) & (g < BAR_GAP[1])
+        phase = ("success" if succ[i].any() else "pull" if held.any() else "grasp" if loose.any() else "approach")
+        rows.append({"episode": i, "instruction": instr[i], "phase": phase, "success": bool(succ[i].any()),
+                     "steps": int(end[i]), "closest_mm": round(float(dist[j]) * 1e3, 1),
+                     "closest_err_mm": [round(float(x) * 1e3, 1) for x in e[j]], "closest_step": j,
+                     "steps_in_grasp_window": int(tight.sum()), "steps_in_loose_window": int(loose.sum()),
+                     "closed_in_loose_window": bool((c & loose).any()), "held_steps": int(held.sum()),
+                     "max_opening": round(float(o.max()), 3)})
+    phases = {p: sum(r["phase"] == p for r in rows) for p in ("approach", "grasp", "pull", "success")}
+    src = "expert" if a.expert else a.checkpoint
+    print(f"OpenDrawer, {src}: {a.episodes} episodes at {res}^2, replan {replan}, {a.max_steps} steps max "
+          f"({time.perf_counter() - t0:.0f} s)")
+    print(f"  {'ep':>3} {'phase':<9}{'closest':>8}  {'err x/y/z (mm)':<20}{'in grasp':>9}{'in loose':>9}"
+          f"{'closed':>7}{'held':>6}{'opened':>7}")
+    for r in rows:
+        ex, ey, ez = r["closest_err_mm"]
+        print(f"  {r['episode']:>3} {r['phase']:<9}{r['closest_mm']:>8.1f}  {ex:>6.1f} {ey:>6.1f} {ez:>6.1f}"
+              f"{'':<1}{r['steps_in_grasp_window']:>9}{r['steps_in_loose_window']:>9}"
+              f"{'yes' if r['closed_in_loose_window'] else 'no':>7}{r['held_steps']:>6}{r['max_opening']:>7.2f}")
+    print(f"  failure phase: {phases}; median closest approach "
+          f"{np.median([r['closest_mm'] for r in rows]):.1f} mm")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"source": src, "resolution": res, "replan": replan, "max_steps": a.max_steps,
+                       "phases": phases, "episodes": rows,
+                       "trace": {"err_mm": np.round(err * 1e3, 1).tolist(), "gap_mm": np.round(gap * 1e3, 1).tolist(),
+                                 "opening": np.round(opening, 3).tolist(), "close": close.astype(int).tolist()}}, f)
+    if a.plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(8, 4))
+        for i in range(a.episodes):
+            ax.plot(np.linalg.norm(err[i, :end[i]], axis=1) * 1e3, color="tab:green" if rows[i]["success"]
+                    else "tab:red", lw=1, alpha=0.7)
+        ax.axhline(np.linalg.norm(TIGHT) * 1e3, color="k", ls="--", lw=0.8,
+                   label="corner of the expert's grasp window (6 / 10 / 25 mm)")
+        ax.set(yscale="log", xlabel="control step", ylabel="|ee - handle bar| (mm)",
+               title=f"OpenDrawer, {src}: {phases['success']}/{a.episodes} (green: success)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(a.plot, dpi=120)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
