@@ -12,8 +12,9 @@ Where a policy comes from (the same ``act`` for all three):
 * ``Policy.create(config, rng, norm_stats=None)``: random init of any config tree (``configs/*.py``);
 * ``dem_jax.checkpoints.torch_io.load_dem(path)``: an official ``dem-v1`` file.
 
-:class:`InferenceOptions` (:mod:`dem_jax.inference.options`) holds the speed switches (compute dtype, ConvNeXt implementation, precomputed head
-constants, packed weights, language per step); their defaults are the measured winners (docs/performance.md).
+:class:`InferenceOptions` (:mod:`dem_jax.inference.options`) holds the speed switches (compute dtype, ConvNeXt
+implementation, precomputed head constants, packed weights, language per step); their defaults are the measured
+winners (docs/performance.md).
 """
 from __future__ import annotations
 
