@@ -7,8 +7,7 @@
   the vision tower first folded (:func:`dem_jax.vision.fold_convnext`) when ``vision_module`` is the folded
   ConvNeXt (``options.vision_fold``);
 - ``head_fast`` with ``options.fast_head`` (MeanFlow heads): the AdaLN modulations of the sampler's fixed
-  ``(r, t)`` steps
-  and the blocks' K|V kernels side by side (:func:`dem_jax.heads.transformer.inference_constants`);
+  ``(r, t)`` steps and the blocks' K|V kernels side by side (:func:`dem_jax.heads.transformer.inference_constants`);
 - ``language`` in the encoder's own compute dtype when the tower runs inside the call (``options.language_per_step``
   or a fine-tuned tower).
 
