@@ -25,6 +25,14 @@ def psnr(a, b):
     return 10 * np.log10(255.0 ** 2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
 
 
+def same_frames(got, want, db=40.0) -> bool:
+    """``got`` are ``want``'s frames up to libx264's run-to-run jitter: the same count, each frame equal or within
+    ``db`` of its counterpart. libx264 is not bit-reproducible from run to run inside one test process (~1 run in
+    5 here): two encodes of the same frames came 43-45 dB apart, where the next frame of an episode is ~36 dB
+    away and another episode's ~18 dB."""
+    return got.shape == want.shape and all(np.array_equal(g, w) or psnr(g, w) >= db for g, w in zip(got, want))
+
+
 def _write(root, lengths, seed=0, **kw):
     rng = np.random.default_rng(seed)
     w = DatasetWriter(root, kitchen_features(32), **kw)
@@ -35,8 +43,9 @@ def _write(root, lengths, seed=0, **kw):
 
 
 def _check_consistent(root, eps, presets=None):
-    """The dataset reads back as ``eps`` (states bit-exact; each episode's frames those of its own mp4, encoded
-    with ``presets[i]``, decoded: packets are copied, not re-encoded) and holds lerobot's invariants."""
+    """The dataset reads back as ``eps`` (states bit-exact; each episode's frames those of its own mp4 encoded with
+    ``presets[i]``, up to libx264's run-to-run jitter; that packets are copied, not re-encoded, is
+    test_a_video_file_is_its_episodes_back_to_back's) and holds lerobot's invariants."""
     ds = LeRobotDataset(root)
     ds.validate(videos=True)
     assert ds.v3 and ds.num_episodes == len(eps)
@@ -50,7 +59,7 @@ def _check_consistent(root, eps, presets=None):
         assert ds.read_lowdim(i)["observation.state"].tobytes() == ep["observation.state"].tobytes()
         solo = root.parent / f"solo_{i}.mp4"
         video.encode_video(solo, ep[CAMS[1]], preset=(presets or {}).get(i, "veryfast"))
-        assert np.array_equal(ds.read_video(i, CAMS[1]), video.decode_video(solo)), i
+        assert same_frames(ds.read_video(i, CAMS[1]), video.decode_video(solo)), i
     info = json.loads((root / "meta/info.json").read_text())
     assert info["total_episodes"] == len(eps) and info["total_frames"] == len(index)
     assert not list(root.rglob("*.partial")) and not (root / ".staging").exists()
