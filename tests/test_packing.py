@@ -32,12 +32,14 @@ def test_packed_policy_same_actions_few_arguments():
     imgs, st = rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(2, 5)).astype(np.float32)
     z0 = jax.random.normal(jax.random.key(3), (2, 4, 3))
     a, b = base.act(imgs, st, "x", z0=z0), packed.act(imgs, st, "x", z0=z0)
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # two programs: XLA may fuse them differently (one element 3e-8 apart on a 2026-12-24 CPU, equal on others)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
     assert len(jax.tree.leaves(packed.call_params())) <= 3 < len(jax.tree.leaves(base.call_params()))
     assert packed.call_params() is packed.call_params()  # packed once, not per call
     packed.params = {**packed.params, "head": jax.tree.map(lambda x: 1.1 * x, packed.params["head"])}
     base.params = packed.params  # new weights: re-packed, same compiled program
-    np.testing.assert_array_equal(np.asarray(packed.act(imgs, st, "x", z0=z0)), np.asarray(base.act(imgs, st, "x", z0=z0)))
+    np.testing.assert_allclose(np.asarray(packed.act(imgs, st, "x", z0=z0)), np.asarray(base.act(imgs, st, "x", z0=z0)),
+                               rtol=1e-6, atol=1e-6)
     assert packed.trace_count == 1
 
 
@@ -52,8 +54,8 @@ def test_packed_per_step_language_weights_travel_in_the_buffers():
     rng = np.random.default_rng(1)
     imgs, st = rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(2, 5)).astype(np.float32)
     z0 = jax.random.normal(jax.random.key(3), (2, 4, 3))
-    np.testing.assert_array_equal(np.asarray(base.act(imgs, st, "open it", z0=z0)),
-                                  np.asarray(packed.act(imgs, st, "open it", z0=z0)))
+    np.testing.assert_allclose(np.asarray(base.act(imgs, st, "open it", z0=z0)),
+                               np.asarray(packed.act(imgs, st, "open it", z0=z0)), rtol=1e-6, atol=1e-6)
     assert set(packed.language_inputs("open it", 2)) == {"ids", "mask"}  # token ids; the weights are packed
     assert "language" in packed._packed[0] and len(jax.tree.leaves(packed.call_params())) <= 3
 
