@@ -79,6 +79,7 @@ def main(argv=None) -> int:
     key = jax.random.PRNGKey(1)
     err, gap, opening, close, succ = [], [], [], [], []
     chunk, t0 = None, time.perf_counter()
+    e, g, _ = probe(state.data)
     for t in range(a.max_steps):
         key, k = jax.random.split(key)
         if expert is not None:
@@ -87,11 +88,11 @@ def main(argv=None) -> int:
             if t % replan == 0:
                 chunk = pol.act(np.asarray(state.obs["images"]), np.asarray(state.obs["state"]), instr, rng=k)
             act = chunk[:, t % replan]
-        e, g, _ = probe(state.data)   # where the ee was when the action was chosen
-        err.append(np.asarray(e)), gap.append(np.asarray(g))
+        err.append(np.asarray(e)), gap.append(np.asarray(g))   # where the ee was when the action was chosen
         close.append(np.asarray(act[:, 11]) >= 0.5)
         state = env.step(state, jnp.asarray(act, jnp.float32))
-        opening.append(np.asarray(probe(state.data)[2]))   # the drawer after the step
+        e, g, o = probe(state.data)
+        opening.append(np.asarray(o))   # the drawer after the step
         succ.append(np.asarray(state.metrics["success_ever"]))
     err, gap, opening = np.stack(err, 1), np.stack(gap, 1), np.stack(opening, 1)   # [N, T, 3], [N, T], [N, T]
     close, succ = np.stack(close, 1), np.stack(succ, 1)

@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     else:
         from dem_jax.evaluation.checkpoint import random_init_policy
         pol = random_init_policy(a.random_init, a.set)[1]  # seed 0: the weights the server builds too
-        source = f"{a.random_init} {' '.join(a.set)} (random init)".replace("  ", " ")
+        source = " ".join([a.random_init, *a.set, "(random init)"])
         serve_argv = ["--random-init", a.random_init] + [f"--set={kv}" for kv in a.set]
     d = pol.config["data"]
     s, k, p = int(d["image_size"]), int(d["num_cameras"]), int(d["state_dim"])

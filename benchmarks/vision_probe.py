@@ -120,9 +120,10 @@ def main(argv=None) -> int:
         if (i + 1) % 200 == 0:
             print(f"  step {i + 1}: loss {float(loss):.4f}", flush=True)
     t_train = time.perf_counter() - t1
-    pred = np.concatenate([np.asarray(jax.jit(predict)(params, jnp.asarray(x_te[i:i + 64])))
+    predict_jit = jax.jit(predict)
+    pred = np.concatenate([np.asarray(predict_jit(params, jnp.asarray(x_te[i:i + 64])))
                            for i in range(0, len(x_te), 64)]) * std + mean
-    pred_tr = np.asarray(jax.jit(predict)(params, jnp.asarray(x_tr[:128]))) * std + mean
+    pred_tr = np.asarray(predict_jit(params, jnp.asarray(x_tr[:128]))) * std + mean
     rmse = np.sqrt(((pred - y_te) ** 2).mean(0)) * 1e3
     rmse_tr = np.sqrt(((pred_tr - y_tr[:128]) ** 2).mean(0)) * 1e3
     base = np.sqrt(((mean - y_te) ** 2).mean(0)) * 1e3

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from dem_jax.model import DTYPES
+
 
 @dataclasses.dataclass(frozen=True)
 class InferenceOptions:
@@ -21,8 +23,8 @@ class InferenceOptions:
     nfe: int | None = None           # sampler steps (None: the config's model.num_sample_steps)
 
     def __post_init__(self):
-        if self.dtype not in ("bfloat16", "float32"):
-            raise ValueError(f"the compute dtype (compute_dtype) must be 'bfloat16' or 'float32', got {self.dtype!r}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"the compute dtype (compute_dtype) must be one of {sorted(DTYPES)}, got {self.dtype!r}")
 
     def replace(self, **kw) -> "InferenceOptions":
         return dataclasses.replace(self, **kw)
