@@ -104,10 +104,6 @@ class Policy:
         pol.source = str(path)
         return pol
 
-    def param_labels(self) -> dict:
-        """optax group labels of :attr:`params` ("vision" | "head" | "language" | "frozen")."""
-        return self.model.param_labels(self.params)
-
     def set_normalizers(self, action=None, state=None) -> None:
         """Replace the action / state normalisers (Normalizer or ChainedNormalizer)."""
         d = self.config["data"]

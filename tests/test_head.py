@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dem_jax.heads import head_apply_fn, init_head, make_head
+from dem_jax.heads import head_apply_fn
+from dem_jax.heads.transformer import init_head, make_head
 from dem_jax.heads.transformer import TokenTransformer, timestep_embedding
 
 TINY = dict(vis_dim=8, lang_dim=6, proprio_dim=5, action_dim=3, chunk=4, dim=32, depth=3, heads=4)

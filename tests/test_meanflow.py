@@ -6,8 +6,10 @@ import numpy as np
 import optax
 import pytest
 
-from dem_jax.heads import (MeanFlowConfig, TokenTransformer, dispersive_loss, head_apply_fn, init_head,
-                           meanflow_loss, meanflow_target, sample, sample_rt)
+from dem_jax.heads import head_apply_fn
+from dem_jax.heads.meanflow import (MeanFlowConfig, dispersive_loss, meanflow_loss, meanflow_target, sample,
+                                    sample_rt)
+from dem_jax.heads.transformer import TokenTransformer, init_head
 
 TINY = dict(vis_dim=8, lang_dim=6, proprio_dim=5, action_dim=3, chunk=4, dim=32, depth=2, heads=4)
 

@@ -9,7 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dem_jax.checkpoints.hf import CheckpointError  # noqa: E402
-from dem_jax.heads import TokenTransformer, init_head, make_head  # noqa: E402
+from dem_jax.heads.transformer import TokenTransformer, init_head, make_head  # noqa: E402
 from dem_jax.normalization import Normalizer, chain  # noqa: E402
 from _tiny import tiny_config  # noqa: E402
 from dem_jax.policy import InferenceOptions, Policy  # noqa: E402
@@ -148,6 +148,17 @@ def test_policy_save_load_round_trip(tmp_path):
     path = tmp_path / "pol.pt"
     save_dem(pol, path)
     ck = read_dem(path)
+    # reading needs no PyTorch (dem_jax.checkpoints.pth): the same dict with torch unimportable
+    import sys
+    saved = sys.modules.pop("torch")
+    try:
+        sys.modules["torch"] = None  # `import torch` raises ImportError
+        no_torch = read_dem(path)
+    finally:
+        sys.modules["torch"] = saved
+    assert {k: v for k, v in no_torch.items() if k != "state_dict"} == {k: v for k, v in ck.items() if k != "state_dict"}
+    assert all(np.array_equal(no_torch["state_dict"][k], torch.load(path, weights_only=True)["state_dict"][k].numpy())
+               for k in ck["state_dict"])
     assert ck["format"] == "dem-v1" and ck["normalizers"] == {"action": 2, "proprio": 1}
     assert ck["omitted_prefixes"] == ["language."]
     keys = set(ck["state_dict"])

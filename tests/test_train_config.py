@@ -115,6 +115,11 @@ def test_range_checks_name_every_bad_field():
     check_config(ml_collections.ConfigDict({"model": {"vision_out_stage": "final"}}))  # a word it also takes
     with pytest.raises(ConfigError, match=r"vision_out_stage='last' must be a finite number or one of \['final'\]"):
         check_config(ml_collections.ConfigDict({"model": {"vision_out_stage": "last"}}))
+    # stage 5 exists in EfficientNet-Lite0 (7 stages), not in a ConvNeXt (4)
+    check_config(load_config("dem.py:tiny_effnet"))
+    assert load_config("dem.py:tiny_effnet").model.vision_out_stage == 5
+    with pytest.raises(ConfigError, match=r"vision_out_stage=5 must be in \[1, 4\] for convnext_test"):
+        check_config(load_config("dem.py:tiny", ["model.vision_out_stage=5"]))
 
 
 def test_bad_config_touches_nothing_and_builder_errors_are_config_errors(tmp_path):

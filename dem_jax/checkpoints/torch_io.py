@@ -15,7 +15,8 @@ The file's DEMConfig becomes a :mod:`dem_jax.config` tree (:func:`config_from_de
 state dict when ``head_size`` names no preset of those dims, ``vision_model_name`` / ``language_model`` that are
 local dirs are read (the architecture from the vision dir's ``config.json``, omitted weights from either dir).
 Loading is strict: any missing key outside ``omitted_prefixes``, unexpected key or shape mismatch raises
-:class:`dem_jax.checkpoints.hf.CheckpointError` listing them. PyTorch is imported only here, lazily.
+:class:`dem_jax.checkpoints.hf.CheckpointError` listing them. Reading needs no PyTorch (:mod:`dem_jax.checkpoints.pth`);
+:func:`save_dem` imports it, lazily.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ import jax
 import numpy as np
 
 from dem_jax import config as config_lib
-from dem_jax.checkpoints import hf
+from dem_jax.checkpoints import hf, pth
 from dem_jax.checkpoints.hf import CheckpointError
 from dem_jax.heads.transformer import SIZES, init_head
 from dem_jax.normalization import from_state_dict as normalizer_from_state_dict
@@ -55,7 +56,7 @@ def _torch():
         import torch
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError("dem-v1 checkpoints are torch.save files: install PyTorch (`pip install torch`, "
-                          "the 'test' extra of dem-jax) to read or write them") from e
+                          "the 'test' extra of dem-jax) to write them") from e
     return torch
 
 
@@ -241,13 +242,12 @@ def save_dem(policy: Policy, path: str | os.PathLike, include_frozen: bool = Fal
 
 
 def read_dem(path: str | os.PathLike) -> dict:
-    """``torch.load`` a dem-v1 file (weights_only) -> dict with numpy ``state_dict``."""
-    torch = _torch()
-    ck = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    """A dem-v1 file -> its dict, the ``state_dict`` numpy (:func:`dem_jax.checkpoints.pth.load`: no PyTorch)."""
+    ck = pth.load(path)
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         got = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
         raise CheckpointError(f"{path} is not a {FORMAT} checkpoint (format {got!r})")
-    return {**ck, "state_dict": {k: _np(v) for k, v in ck["state_dict"].items()}}
+    return ck
 
 
 def policy_from_checkpoint(ck: Mapping, encoder=None, options: InferenceOptions | None = None,

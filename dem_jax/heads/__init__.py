@@ -18,9 +18,7 @@ from functools import partial
 from typing import Any, Callable
 
 from dem_jax.heads import act, diffusion, flow_matching, meanflow
-from dem_jax.heads.meanflow import (MeanFlowConfig, dispersive_loss, meanflow_loss, meanflow_target,
-                                    sample, sample_rt)
-from dem_jax.heads.transformer import SIZES, TokenTransformer, init_head, make_head
+from dem_jax.heads.transformer import TokenTransformer
 
 
 def head_apply_fn(head: TokenTransformer):
@@ -47,7 +45,7 @@ class Objective:
 
 
 def _meanflow(m) -> Objective:
-    cfg = MeanFlowConfig(ratio_r_eq_t=m["ratio_r_eq_t"], dispersive_weight=m["dispersive_weight"],
+    cfg = meanflow.MeanFlowConfig(ratio_r_eq_t=m["ratio_r_eq_t"], dispersive_weight=m["dispersive_weight"],
                          dispersive_tau=m["dispersive_tau"], prediction=m["prediction"], mu=m["mf_mu"],
                          sigma=m["mf_sigma"], ratio_sampler=m["ratio_sampler"], sampler_nfe=m["num_sample_steps"],
                          loss_space=m["loss_space"], tangent=m["tangent"], onestep_weight=m["onestep_weight"])
@@ -87,7 +85,3 @@ def make_objective(model_cfg) -> Objective:
         raise ValueError(f"unknown model.head {kind!r}; expected one of {tuple(OBJECTIVES)}")
     return OBJECTIVES[kind](model_cfg)
 
-
-__all__ = ["SIZES", "TokenTransformer", "make_head", "init_head", "head_apply_fn", "MeanFlowConfig",
-           "meanflow_loss", "meanflow_target", "sample", "sample_rt", "dispersive_loss", "Objective",
-           "OBJECTIVES", "make_objective"]

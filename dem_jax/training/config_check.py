@@ -46,7 +46,8 @@ RULES: dict[str, tuple[Callable, str]] = {
     "data.collect.episodes_per_task": _at_least(1),
     "data.collect.num_worlds": _at_least(1),
     "data.collect.workers": _at_least(1),
-    "model.vision_out_stage": ((lambda v: 1 <= v <= 4), "must be in [1, 4] or 'final'"),
+    "model.vision_out_stage": ((lambda v: 1 <= v <= 7), "must be in [1, 4] (ConvNeXt), [1, 7] (EfficientNet) or "
+                               "'final'"),
     "model.head_dim": _at_least(1),
     "model.head_depth": _at_least(1),
     "model.head_heads": _at_least(1),
@@ -111,6 +112,9 @@ def check_config(config) -> None:
             near = difflib.get_close_matches(str(v), [str(a) for a in allowed], n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
             problems.append(f"config.{key}={v!r} is not one of {list(allowed)}{hint}")
+    stage, vision = get_dotted(config, "model.vision_out_stage", None), get_dotted(config, "model.vision", "")
+    if isinstance(stage, int) and stage > 4 and not str(vision).startswith("efficientnet"):
+        problems.append(f"config.model.vision_out_stage={stage} must be in [1, 4] for {vision}")
     chunk, replan = get_dotted(config, "data.chunk", None), get_dotted(config, "model.replan_every", None)
     if isinstance(chunk, int) and isinstance(replan, int) and replan > chunk >= 1:
         problems.append(f"config.model.replan_every={replan} must be <= config.data.chunk={chunk}")
