@@ -13,7 +13,10 @@ ImageNet EfficientNet-Lite0 tower PyPI ships). Ablation rows live in ``configs/a
 """
 from dem_jax.config import base_config
 
-TINY_TASKS = ("OpenDrawer", "TurnOnSinkFaucet")  # two registered envs.TASKS with reliable experts
+# the README job's two tasks: a lever and language-named navigation, what 60 kitchens at 64^2 teach (faucet 8-10/16,
+# navigation 6-8/16 with successes in 4 of its 5 named targets); OpenDrawer, the tasks before 2026-12-24, stayed at
+# 0-2/16 in every CPU run: its grasp needs ~1 cm sideways, which 60 kitchens cannot teach (docs/learning.md R6, R7)
+TINY_TASKS = ("TurnOnSinkFaucet", "NavigateKitchen")
 # every implemented task (envs.TASKS; a test keeps them equal)
 MID_TASKS = ("OpenDrawer", "TurnOnSinkFaucet", "TurnOnMicrowave", "NavigateKitchen", "PickPlaceCounterToCabinet",
              "CoffeeSetupMug", "OpenCabinet", "TurnOffStove", "PickPlaceDrawerToCounter", "PickPlaceCounterToStove",

@@ -83,6 +83,8 @@ def test_policy_and_server_load_no_video_table_or_simulator_libraries():
     import sys
     code = ("import sys; import dem_jax.policy, dem_jax.serve.server, dem_jax.training.checkpointing, "
             "dem_jax.evaluation.checkpoint; from dem_jax.data import DatasetError; "
+            # the server's observation names (2026-12-24: on a GPU machine without PyAV this imported it and failed)
+            "from dem_jax.serve.protocol import camera_names; camera_names(2); "
             "print(sorted(m for m in ('av', 'pyarrow', 'mujoco') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr

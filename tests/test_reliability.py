@@ -86,12 +86,13 @@ def test_an_interrupted_collection_resumes_in_its_format_and_completes(tmp_path,
     from dem_jax.data.synthetic import synthetic_episode
     from dem_jax.training import data
     rng = np.random.default_rng(0)
-    for task in ("OpenDrawer", "TurnOnSinkFaucet"):
+    tiny_tasks = list(load_config("dem.py:tiny").data.tasks)
+    for task in tiny_tasks:
         w = DatasetWriter(tmp_path / task, kitchen_features(32), dataset_format=fmt)
         for i in range(2):
             w.add_episode(synthetic_episode(rng, 5, 32), "open it", {"task_name": task, "batch": i})
         del w   # interrupted: no finalize
-    counted = {t: data.recorded_episodes(tmp_path / t) for t in ("OpenDrawer", "TurnOnSinkFaucet")}
+    counted = {t: data.recorded_episodes(tmp_path / t) for t in tiny_tasks}
     assert counted == dict.fromkeys(counted, 0 if fmt == "v3.0" else 2)
     calls = []
 
@@ -106,8 +107,8 @@ def test_an_interrupted_collection_resumes_in_its_format_and_completes(tmp_path,
     cfg = load_config("dem.py:tiny", [f"data.dataset_dir={tmp_path}", "data.collect.episodes_per_task=3",
                                       "data.image_size=32"])
     source, stats, instructions, _ = data.make_data(cfg, 4)
-    assert calls == [["OpenDrawer", "TurnOnSinkFaucet"]]
-    assert open_dataset(tmp_path / "OpenDrawer").num_episodes == 3 and "open it" in instructions
+    assert calls == [tiny_tasks]
+    assert open_dataset(tmp_path / tiny_tasks[0]).num_episodes == 3 and "open it" in instructions
     assert next(iter(source))["images"].shape[0] == 4
     source.close()
 

@@ -13,12 +13,16 @@
 """
 import importlib
 
+#: the kitchen datasets' camera names in model order (0: the scene camera, 1: the wrist camera); here, not in
+#: kitchen_demos, so that the server reads them without loading PyAV / pyarrow
+DEFAULT_CAMERAS = ("robot0_agentview_left", "robot0_eye_in_hand")
+
 #: the package's names -> the module that defines them (imported on first use: ``dem_jax.data.errors`` alone,
 #: what the checkpoint and config code read, loads neither PyAV nor pyarrow)
-_WHERE = {"DatasetError": "errors", "DEFAULT_CAMERAS": "kitchen_demos", "KitchenDemosDataset": "kitchen_demos",
+_WHERE = {"DatasetError": "errors", "KitchenDemosDataset": "kitchen_demos",
           "find_datasets": "kitchen_demos", "open_dataset": "kitchen_demos", "LeRobotDataset": "lerobot",
           "DatasetWriter": "writer", "EpisodeRecorder": "writer", "kitchen_features": "writer"}
-__all__ = list(_WHERE)
+__all__ = ["DEFAULT_CAMERAS", *_WHERE]
 
 
 def __getattr__(name: str):

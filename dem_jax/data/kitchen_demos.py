@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dem_jax.data import DEFAULT_CAMERAS  # policy cameras: 0 = scene (left agent view), 1 = wrist (eye in hand)
 from dem_jax.data.errors import DatasetError
 from dem_jax.data.lerobot import ACTION_KEY, STATE_KEY, LeRobotDataset, read_json
 
@@ -28,8 +29,6 @@ STATE_LAYOUT = (("base_position", 3), ("base_rotation", 4), ("end_effector_posit
                 ("end_effector_rotation_relative", 4), ("gripper_qpos", 2))
 ACTION_LAYOUT = (("base_motion", 4), ("control_mode", 1), ("end_effector_position", 3),
                  ("end_effector_rotation", 3), ("gripper_close", 1))
-# Policy cameras: 0 = scene (left agent view), 1 = wrist (eye in hand).
-DEFAULT_CAMERAS = ("robot0_agentview_left", "robot0_eye_in_hand")
 EMBODIMENT = {"robot_name": "PandaOmron", "robot_type": "PandaOmron", "record_frequency": 20.0,
               "body_controller_frequency": 20.0, "hand_controller_frequency": 20.0,
               "embodiment_tag": "robocasa_panda_omron"}

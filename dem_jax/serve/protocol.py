@@ -164,5 +164,5 @@ class ObservationSpec:
 def camera_names(num_cameras: int) -> tuple[str, ...]:
     """Observation names of the model's cameras, in model order: the kitchen datasets' cameras (index 0 the scene
     camera ``robot0_agentview_left``, 1 the wrist camera ``robot0_eye_in_hand``), then ``camera_<i>``."""
-    from dem_jax.data.kitchen_demos import DEFAULT_CAMERAS
+    from dem_jax.data import DEFAULT_CAMERAS
     return tuple(DEFAULT_CAMERAS[i] if i < len(DEFAULT_CAMERAS) else f"camera_{i}" for i in range(num_cameras))
