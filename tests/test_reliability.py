@@ -70,7 +70,7 @@ def test_an_interrupted_collection_is_resumed_not_trained_on(tmp_path, monkeypat
         calls.append(list(tasks))
         raise KeyboardInterrupt
     monkeypatch.setattr(data, "generate_demos", collect)
-    cfg = load_config("dem.py:tiny", [f"data.dataset_dir='{root}'"])
+    cfg = load_config("dem.py:tiny", [f"data.dataset_dir='{root}'", "data.tasks=('OpenDrawer','TurnOnSinkFaucet')"])
     with pytest.raises(KeyboardInterrupt):
         data.make_data(cfg, 16)
     assert calls == [["OpenDrawer", "TurnOnSinkFaucet"]]
