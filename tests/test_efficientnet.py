@@ -99,3 +99,22 @@ def test_imagenet_weights_classify_grace_hopper():
     assert int(p.argmax()) == 652 and p[652] > 0.3, (int(p.argmax()), float(p.max()))
     # the same params as tokens: stage 7's map, 7 x 7 at 224^2
     assert spec.module.apply({"params": params}, img[None]).shape == (1, 49, 320)
+
+
+def test_a_policy_on_it_saves_and_loads_as_dem_v1(tmp_path):
+    """save_dem -> load_dem of an EfficientNet-Lite0 policy (a dem-jax file: the official package has no such
+    tower) gives back the same weights and actions."""
+    from _tiny import tiny_config
+    from dem_jax.checkpoints.torch_io import load_dem, save_dem
+    from dem_jax.policy import InferenceOptions, Policy
+    opts = InferenceOptions(dtype="float32")
+    pol = Policy.create(tiny_config(vision="efficientnet_lite0", vision_out_stage=5), jax.random.PRNGKey(0), options=opts)
+    save_dem(pol, tmp_path / "p.pt")
+    back = load_dem(tmp_path / "p.pt", options=opts, language="none")  # as the other dem-v1 tests: no text model
+    assert back.model.vision.name == "efficientnet_lite0" and back.model.vision.num_tokens() == 4
+    for a, b in zip(jax.tree.leaves(pol.params), jax.tree.leaves(back.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rng = np.random.default_rng(0)
+    imgs, st = rng.integers(0, 256, (1, 2, 32, 32, 3), dtype=np.uint8), rng.normal(size=(1, 5)).astype(np.float32)
+    z0 = np.ones((1, 4, 3), np.float32)
+    np.testing.assert_array_equal(np.asarray(pol.act(imgs, st, "x", z0=z0)), np.asarray(back.act(imgs, st, "x", z0=z0)))

@@ -117,8 +117,8 @@ def _local_dir(name) -> Path | None:
 
 def _vision_name(enc: str, model_name) -> str:
     """Our tower name of a DEMConfig ``vision_encoder`` (+ a local ``vision_model_name`` config dir)."""
-    if enc == "dinov3_vit_base":
-        return "dinov3_vit_base"
+    if enc in ("dinov3_vit_base", "efficientnet_lite0"):  # the second only in files dem-jax writes
+        return enc
     if enc not in ("dinov3_convnext_base", "convnext_test"):
         raise CheckpointError(f"unsupported vision_encoder {enc!r} (dinov3_convnext_base | dinov3_vit_base)")
     d = _local_dir(model_name)
@@ -144,9 +144,10 @@ def config_from_dem(dem: Mapping, state_dict: Mapping | None = None, omitted=())
               "freeze_vision": False, "freeze_language": True, "max_language_tokens": 32, "head_size": "new100m",
               "proprio_dim": 16, "action_dim": 12, "chunk": 16}, **dict(dem)}
     m["vision"] = _vision_name(dem["vision_encoder"], dem.get("vision_model_name"))
-    stage = {"stage3": 3, "final": "final"}.get(dem["vision_feature_stage"])
+    fs = str(dem["vision_feature_stage"])  # the official package writes "stage3" | "final"; dem-jax "stage<N>" too
+    stage = "final" if fs == "final" else int(fs[5:]) if fs[:5] == "stage" and fs[5:].isdigit() else None
     if stage is None:
-        raise CheckpointError(f"vision_feature_stage must be 'stage3' or 'final', got {dem['vision_feature_stage']!r}")
+        raise CheckpointError(f"vision_feature_stage must be 'stage<N>' or 'final', got {fs!r}")
     m["vision_out_stage"] = stage
     if "vision." in omitted and _local_dir(dem.get("vision_model_name")):
         m["vision_checkpoint"] = str(dem["vision_model_name"])
@@ -177,7 +178,7 @@ def dem_config(config) -> dict:
     m = c["model"]
     lang = m["language"]
     return {"vision_encoder": m["vision"], "vision_model_name": m["vision_checkpoint"] or None,
-            "vision_feature_stage": "final" if m["vision_out_stage"] == "final" else "stage3",
+            "vision_feature_stage": "final" if m["vision_out_stage"] == "final" else f"stage{m['vision_out_stage']}",
             "vision_pretrained": bool(m["vision_checkpoint"]),
             "language_model": m["language_checkpoint"] or ("chandar-lab/NeoBERT" if lang == "neobert" else lang),
             "language_backend": "neobert" if lang == "neobert" else "hf",
