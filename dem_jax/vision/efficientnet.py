@@ -97,7 +97,6 @@ class MBConv(nn.Module):
         if self.expand != 1:
             h = nn.relu6(BatchNorm(self.dtype, name="_bn0")(_conv(cin * self.expand, 1, dtype=self.dtype,
                                                                    name="_expand_conv")(h)))
-        c = h.shape[-1]
         h = Depthwise(self.kernel, self.stride, self.dtype, name="_depthwise_conv")(h)
         h = nn.relu6(BatchNorm(self.dtype, name="_bn1")(h))
         h = BatchNorm(self.dtype, name="_bn2")(_conv(self.out, 1, dtype=self.dtype, name="_project_conv")(h))
