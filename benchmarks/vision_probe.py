@@ -6,10 +6,10 @@
 OpenDrawer's start states (``envs.make("OpenDrawer")`` resets in the demonstration seed range: the robot's base
 placed -0.32..-0.26 m in front of the drawer, +-8 cm sideways, +-0.06 rad) are rendered at ``--resolution`` and
 labelled with the privileged offset of the end effector from the handle bar (x: the pull axis, y: sideways, z; m).
-The DEM vision tower of ``--vision`` (random init as the README job's ``convnext_test``, or ``--checkpoint``; stage ``--stage`` tokens
-of the cameras in ``--cameras``), with one linear read-out of all its tokens, is trained to regress the offset
-(Adam, ``--steps`` x ``--batch``), and the held-out start states report RMSE per axis in mm and R^2 against
-always answering the training mean. A policy must resolve y to about 1 cm to grasp (the expert closes within
+The DEM vision tower of ``--vision`` (random init as the README job's ``convnext_test``, or ``--checkpoint``; stage
+``--stage`` tokens of the cameras in ``--cameras``), with one linear read-out of all its tokens, is trained to
+regress the offset (Adam, ``--steps`` x ``--batch``), and the held-out start states report RMSE per axis in mm and
+R^2 against always answering the training mean. A policy must resolve y to about 1 cm to grasp (the expert closes within
 |y| < 10 mm); the README job's policy corrected 25 % of its start offset (``benchmarks/grasp_trace.py``).
 """
 from __future__ import annotations
@@ -130,7 +130,8 @@ def main(argv=None) -> int:
     rmse_tr = np.sqrt(((pred_tr - y_tr[:128]) ** 2).mean(0)) * 1e3
     base = np.sqrt(((mean - y_te) ** 2).mean(0)) * 1e3
     r2 = 1 - (rmse / base) ** 2
-    res = {"resolution": a.resolution, "vision": a.vision, "checkpoint": a.checkpoint, "stage": a.stage, "cameras": a.cameras, "shift": a.shift,
+    res = {"resolution": a.resolution, "vision": a.vision, "checkpoint": a.checkpoint, "stage": a.stage,
+           "cameras": a.cameras, "shift": a.shift,
            "tokens": n_tok, "train": a.train, "test": a.test, "steps": a.steps, "batch": a.batch, "lr": a.lr,
            "rmse_mm": dict(zip("xyz", np.round(rmse, 1).tolist())),
            "train_rmse_mm": dict(zip("xyz", np.round(rmse_tr, 1).tolist())),

@@ -108,7 +108,8 @@ def test_a_policy_on_it_saves_and_loads_as_dem_v1(tmp_path):
     from dem_jax.checkpoints.torch_io import load_dem, save_dem
     from dem_jax.policy import InferenceOptions, Policy
     opts = InferenceOptions(dtype="float32")
-    pol = Policy.create(tiny_config(vision="efficientnet_lite0", vision_out_stage=5), jax.random.PRNGKey(0), options=opts)
+    pol = Policy.create(tiny_config(vision="efficientnet_lite0", vision_out_stage=5), jax.random.PRNGKey(0),
+                        options=opts)
     save_dem(pol, tmp_path / "p.pt")
     back = load_dem(tmp_path / "p.pt", options=opts, language="none")  # as the other dem-v1 tests: no text model
     assert back.model.vision.name == "efficientnet_lite0" and back.model.vision.num_tokens() == 4

@@ -2,8 +2,10 @@
 
 For the weights PyPI packages ship as ``.pth`` (the EfficientNet-Lite0 tower) and for official ``dem-v1`` files
 (:func:`dem_jax.checkpoints.torch_io.read_dem`), so that neither needs a PyTorch install. ``load`` returns the
-saved object (dicts, lists, tuples, strings, numbers) with every tensor as a numpy array. Both layouts of ``torch.save`` are read: the zip archive (``data.pkl`` + ``data/<key>``
-storages; the default since torch 1.6) and the legacy stream (magic number, protocol, system info, the pickle,
+saved object (dicts, lists, tuples, strings, numbers) with every tensor as a numpy array.
+
+Both layouts of ``torch.save`` are read: the zip archive (``data.pkl`` + ``data/<key>`` storages; the default
+since torch 1.6) and the legacy stream (magic number, protocol, system info, the pickle,
 the storage keys, then each storage as an int64 element count and its bytes). The unpickler is restricted: it
 builds only ``collections.OrderedDict`` and ``torch._utils._rebuild_tensor_v2`` of typed storages; anything else
 in the file raises :class:`CheckpointError` (nothing in it is executed; ``torch.load(weights_only=True)`` allows
@@ -68,10 +70,11 @@ def _walk(obj, fn):
     return obj
 
 
-def _tensors(obj) -> list:
+def _storage_dtypes(obj) -> dict:
+    """``{storage key: dtype}`` of the tensors in ``obj`` (views of one storage share its key)."""
     found = []
     _walk(obj, found.append)
-    return found
+    return {t.key: t.dtype for t in found}
 
 
 def load(path: str | os.PathLike):
@@ -84,7 +87,7 @@ def load(path: str | os.PathLike):
                 raise CheckpointError(f"{path} is a zip without data.pkl: not a torch.save file")
             obj = _Unpickler(io.BytesIO(z.read(pkl))).load()
             root = pkl[: -len("data.pkl")]
-            storages = {t.key: np.frombuffer(z.read(f"{root}data/{t.key}"), t.dtype) for t in _tensors(obj)}
+            storages = {k: np.frombuffer(z.read(f"{root}data/{k}"), dt) for k, dt in _storage_dtypes(obj).items()}
     else:
         with open(path, "rb") as f:
             try:
@@ -94,7 +97,7 @@ def load(path: str | os.PathLike):
             if magic != MAGIC or protocol != PROTOCOL or not info.get("little_endian", False):
                 raise CheckpointError(f"{path} is not a little-endian torch.save file")
             obj = _Unpickler(f).load()
-            dtypes = {t.key: t.dtype for t in _tensors(obj)}
+            dtypes = _storage_dtypes(obj)
             storages = {}
             for key in _Unpickler(f).load():
                 (n,) = struct.unpack("<q", f.read(8))
