@@ -9,8 +9,8 @@ labelled with the privileged offset of the end effector from the handle bar (x: 
 The DEM vision tower of ``--vision`` (random init as the README job's ``convnext_test``, or ``--checkpoint``; stage
 ``--stage`` tokens of the cameras in ``--cameras``), with one linear read-out of all its tokens, is trained to
 regress the offset (Adam, ``--steps`` x ``--batch``), and the held-out start states report RMSE per axis in mm and
-R^2 against always answering the training mean. A policy must resolve y to about 1 cm to grasp (the expert closes within
-|y| < 10 mm); the README job's policy corrected 25 % of its start offset (``benchmarks/grasp_trace.py``).
+R^2 against always answering the training mean. A policy must resolve y to about 1 cm to grasp (the expert closes
+within |y| < 10 mm); the README job's policy corrected 25 % of its start offset (``benchmarks/grasp_trace.py``).
 """
 from __future__ import annotations
 
