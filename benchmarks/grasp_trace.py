@@ -15,7 +15,6 @@ success. The failure phase: ``approach`` (never inside the loose window), ``gras
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -23,7 +22,7 @@ import time
 import numpy as np
 
 import dem_jax  # noqa: F401  (XLA flags before jax starts)
-from envs.argtypes import int_at_least
+from dem_jax.evaluation.trace import plot_traces, rollout_args, trace_parser
 
 TIGHT = np.array([0.006, 0.010, 0.025])   # the expert's closing window |err| per axis (m)
 LOOSE = np.array([0.015, 0.020, 0.040])   # its looser window while the fingers close (m)
@@ -31,73 +30,28 @@ BAR_GAP = (0.010, 0.024)                  # finger gap closed on the 16 mm bar (
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", help="training workdir of the policy")
-    src.add_argument("--expert", action="store_true", help="trace the scripted expert instead")
-    p.add_argument("--episodes", type=int_at_least(1), default=16, help="worlds (one episode each)")
-    p.add_argument("--max-steps", type=int_at_least(1), default=300, help="control steps per episode")
-    p.add_argument("--replan", type=int_at_least(1), default=None, help="actions per policy call "
-                   "(default: the checkpoint's model.replan_every)")
-    p.add_argument("--resolution", type=int_at_least(8), default=None, help="camera px (default: the checkpoint's)")
-    p.add_argument("--json", metavar="OUT", help="write per-episode results and the per-step traces here")
-    p.add_argument("--plot", metavar="PNG", help="plot the distance to the bar over time")
-    return p.parse_args(argv)
+    return trace_parser(__doc__.split("\n\n")[0], 300, "the distance to the bar").parse_args(argv)
 
 
 def main(argv=None) -> int:
     a = parse_args(argv)
     import jax
-    import jax.numpy as jnp
 
-    import envs
-    from dem_jax.evaluation.runner import eval_instructions
-    from dem_jax.evaluation.seeds import EVAL_SEED_OFFSET
     from envs import ik
     from envs.tasks import base, open_drawer
 
-    pol, replan, res = None, 1, a.resolution or 64
-    if a.checkpoint:
-        from dem_jax.policy import Policy
-        pol = Policy.from_checkpoint(a.checkpoint)
-        res = a.resolution or pol.model.image_size
-        replan = a.replan or min(max(int(pol.config["model"]["replan_every"]), 1), pol.model.chunk)
-    env = envs.make("OpenDrawer", num_worlds=a.episodes, resolution=res, seed_offset=EVAL_SEED_OFFSET,
-                    render=pol is not None)
-    ctx = env.ctx
-
-    @jax.jit
-    def probe(d):
+    def probe(ctx, d, info):
         def one(d):
             pos, _ = ik.ee_pose(d, ctx.ids)
             return pos - open_drawer.handle_pos(ctx, d), base.finger_gap(ctx, d), open_drawer.drawer_open(ctx, d)
         return jax.vmap(one)(d)
 
-    state = env.reset(jax.random.PRNGKey(0))
-    instr = eval_instructions("OpenDrawer", env.instruction(state), 0, 0)
-    expert = envs.expert(env) if a.expert else None
-    key = jax.random.PRNGKey(1)
-    err, gap, opening, close, succ = [], [], [], [], []
-    chunk, t0 = None, time.perf_counter()
-    e, g, _ = probe(state.data)
-    for t in range(a.max_steps):
-        key, k = jax.random.split(key)
-        if expert is not None:
-            act = expert.act(state, k)
-        else:
-            if t % replan == 0:
-                chunk = pol.act(np.asarray(state.obs["images"]), np.asarray(state.obs["state"]), instr, rng=k)
-            act = chunk[:, t % replan]
-        err.append(np.asarray(e)), gap.append(np.asarray(g))   # where the ee was when the action was chosen
-        close.append(np.asarray(act[:, 11]) >= 0.5)
-        state = env.step(state, jnp.asarray(act, jnp.float32))
-        e, g, o = probe(state.data)
-        opening.append(np.asarray(o))   # the drawer after the step
-        succ.append(np.asarray(state.metrics["success_ever"]))
-    err, gap, opening = np.stack(err, 1), np.stack(gap, 1), np.stack(opening, 1)   # [N, T, 3], [N, T], [N, T]
-    close, succ = np.stack(close, 1), np.stack(succ, 1)
-    # an episode ends at its first success (what evaluate.py counts); later steps are not read
-    end = np.where(succ.any(1), succ.argmax(1) + 1, a.max_steps)
+    t0 = time.perf_counter()
+    src, res, replan, instr, probes, acts, succ, end = rollout_args("OpenDrawer", probe, a)
+    err = np.stack([p[0] for p in probes[:-1]], 1)    # [N, T, 3]: where the ee was when the action was chosen
+    gap = np.stack([p[1] for p in probes[:-1]], 1)    # [N, T]
+    opening = np.stack([p[2] for p in probes[1:]], 1)  # [N, T]: the drawer after the step
+    close = acts[:, :, 11] >= 0.5
     rows = []
     for i in range(a.episodes):
         e, g, c, o = err[i, :end[i]], gap[i, :end[i]], close[i, :end[i]], opening[i, :end[i]]
@@ -114,7 +68,6 @@ def main(argv=None) -> int:
                      "closed_in_loose_window": bool((c & loose).any()), "held_steps": int(held.sum()),
                      "max_opening": round(float(o.max()), 3)})
     phases = {p: sum(r["phase"] == p for r in rows) for p in ("approach", "grasp", "pull", "success")}
-    src = "expert" if a.expert else a.checkpoint
     print(f"OpenDrawer, {src}: {a.episodes} episodes at {res}^2, replan {replan}, {a.max_steps} steps max "
           f"({time.perf_counter() - t0:.0f} s)")
     print(f"  {'ep':>3} {'phase':<9}{'closest':>8}  {'err x/y/z (mm)':<20}{'in grasp':>9}{'in loose':>9}"
@@ -133,20 +86,9 @@ def main(argv=None) -> int:
                        "trace": {"err_mm": np.round(err * 1e3, 1).tolist(), "gap_mm": np.round(gap * 1e3, 1).tolist(),
                                  "opening": np.round(opening, 3).tolist(), "close": close.astype(int).tolist()}}, f)
     if a.plot:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(8, 4))
-        for i in range(a.episodes):
-            ax.plot(np.linalg.norm(err[i, :end[i]], axis=1) * 1e3, color="tab:green" if rows[i]["success"]
-                    else "tab:red", lw=1, alpha=0.7)
-        ax.axhline(np.linalg.norm(TIGHT) * 1e3, color="k", ls="--", lw=0.8,
-                   label="corner of the expert's grasp window (6 / 10 / 25 mm)")
-        ax.set(yscale="log", xlabel="control step", ylabel="|ee - handle bar| (mm)",
-               title=f"OpenDrawer, {src}: {phases['success']}/{a.episodes} (green: success)")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(a.plot, dpi=120)
+        plot_traces(a.plot, [np.linalg.norm(err[i, :end[i]], axis=1) * 1e3 for i in range(a.episodes)],
+                    [r["success"] for r in rows], "|ee - handle bar| (mm)", f"OpenDrawer, {src}",
+                    np.linalg.norm(TIGHT) * 1e3, "corner of the expert's grasp window (6 / 10 / 25 mm)", log=True)
     return 0
 
 

@@ -50,6 +50,10 @@ def base_config() -> ml_collections.ConfigDict:
     #                                     frame, ~1.9x the bytes)
     c.data.collect.pix_fmt = "auto"  # demo videos' pixel format: "auto" = yuv420p (browser-safe) | "yuv444p" (full
     #                                  chroma: 41.0 vs 31.6 dB PSNR on 64^2 kitchen renders, docs/data.md)
+    c.data.collect.perturb = 0.0     # std of the random base-velocity offset the env steps on top of the expert's
+    #                                  action, held 10 steps, while the expert's action is recorded (DART-style
+    #                                  recovery data, dem_jax.data.collect.perturbed); 0: none
+    c.data.collect.perturb_arm = 0.0  # the same for the ee position delta (action units: 1.0 = 5 cm per step)
 
     c.model = ml_collections.ConfigDict()
     c.model.vision = "dinov3_convnext_base"   # dem_jax.vision.NAMES entry

@@ -30,7 +30,7 @@ from dem_jax.inference import weights as inference_weights
 from dem_jax.inference.options import InferenceOptions
 from dem_jax.inference.packing import unpack
 from dem_jax.model import DEMModel, dtype, normalizers
-from dem_jax.normalization import ChainedNormalizer, Normalizer, fit_chain
+from dem_jax.normalization import ChainedNormalizer, Normalizer
 
 __all__ = ["InferenceOptions", "Policy"]
 
@@ -113,12 +113,6 @@ class Policy:
             if not isinstance(n, (Normalizer, ChainedNormalizer)) or n.dim != dim:
                 raise ValueError(f"{name} normaliser must be a Normalizer of dim {dim}")
             self.normalizers[name] = n
-
-    def fit_normalizers(self, actions, states, action_q=None, state_q=None) -> None:
-        """Fit mean/std (ddof = 1) on raw ``actions [..., A]`` / ``states [..., P]``; ``*_q = (q01, q99)``
-        first applies the quantile stage (research chain)."""
-        self.set_normalizers(action=fit_chain(actions, *(action_q or (None, None))),
-                             state=fit_chain(states, *(state_q or (None, None))))
 
     # ------------------------------------------------------------------ prepared weights
     def inference_params(self) -> dict:

@@ -321,3 +321,31 @@ def test_preset_reaches_the_videos_and_a_bad_one_is_refused(tmp_path, monkeypatc
     assert "invalid choice: 'warp9'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="preset must be one of libx264's"):
         VideoEncoder(tmp_path / "x.mp4", 16, 16, preset="warp9")
+
+
+def test_perturbed_collection_records_the_experts_action_and_steps_the_offset_one(tmp_path):
+    """DART-style data (collect --perturb): the dataset holds the expert's actions, the env stepped them plus an
+    offset on the base velocities and ee position delta only, held for PERTURB_HOLD steps."""
+    from dem_jax.data.collect import PERTURB_HOLD, perturbed
+
+    def small_act(state, key):   # inside [-1, 1] with room: the offset is never clipped here
+        return np.tanh(fake_act(state, key)) * 0.05
+
+    class Logging(FakeEnv):
+        stepped = []
+
+        def step(self, state, action):
+            self.stepped.append((np.asarray(state.info["step"]), small_act(state, None), np.asarray(action)))
+            return super().step(state, action)
+
+    env = Logging(num_worlds=3, goals=[10, 10, 10])
+    collect_one("OpenDrawer", env, perturbed(small_act, 0.3, 0.1), tmp_path, 3, 16, progress=False)
+    ds = LeRobotDataset(tmp_path / "OpenDrawer")
+    recorded = np.concatenate([ds.read_lowdim(i)["action"] for i in range(3)])
+    clean = np.concatenate([np.stack([c[w] for _, c, _ in env.stepped]) for w in range(3)])
+    np.testing.assert_allclose(recorded, clean, rtol=0, atol=1e-6)   # what the expert asked for, not the offset
+    off = np.stack([x - c for _, c, x in env.stepped], 1)             # [3 worlds, 10 steps, 12]
+    moved = np.abs(off) > 1e-6
+    assert moved[..., 0:3].all() and moved[..., 5:8].all() and not moved[..., [3, 4, 8, 9, 10, 11]].any()
+    assert PERTURB_HOLD >= 10 and np.allclose(off[:, 1:], off[:, :1])   # one offset per world for the hold
+    assert not np.allclose(off[0], off[1])                              # each world its own

@@ -22,7 +22,7 @@ TOOLS = ["train.py", "evaluate.py", *(f"envs/{n}.py" for n in ("bench", "expert_
          "dem_jax/data/collect.py",
          "dem_jax/bench/__main__.py", "dem_jax/serve/__main__.py", "dem_jax/training/curves.py",
          *(f"dem_jax/bench/{n}.py" for n in ("profiling", "training", "data", "evaluation")),
-         *(f"benchmarks/{n}.py" for n in ("collect_record", "device_assets", "eval_split", "grasp_trace",
+         *(f"benchmarks/{n}.py" for n in ("collect_record", "device_assets", "eval_split", "grasp_trace", "nav_trace",
                                              "host_overhead",
                                              "lerobot_conformance", "pack_wheels", "pix_fmt_psnr", "policy_call",
                                              "serve_latency", "vision_probe"))]

@@ -6,7 +6,7 @@ import pytest
 
 from _tiny import tiny_config
 from dem_jax.model import DEMModel
-from dem_jax.normalization import Normalizer
+from dem_jax.normalization import Normalizer, fit_chain
 from dem_jax.policy import InferenceOptions, Policy
 
 
@@ -206,13 +206,13 @@ def test_trainable_language_gets_params_and_gradients():
     assert sum(float(jnp.abs(x).sum()) for x in jax.tree.leaves(g["language"])) > 0
 
 
-def test_cached_kind_and_normaliser_fit():
+def test_cached_kind_and_normaliser_set():
     with pytest.raises(ValueError, match="language_dim"):
         Policy.create(tiny_config(language="cached"), jax.random.key(0))
     p = Policy(tiny_config(language="cached", language_dim=6), {})
     rng = np.random.default_rng(0)
     acts, states = rng.normal(2, 3, (100, 4, 3)), rng.normal(size=(100, 5))
-    p.fit_normalizers(acts, states)
+    p.set_normalizers(action=fit_chain(acts), state=fit_chain(states))
     np.testing.assert_allclose(np.asarray(p.normalizers["action"].scale),
                                acts.reshape(-1, 3).std(0, ddof=1), rtol=1e-5)
     with pytest.raises(ValueError, match="dim 3"):

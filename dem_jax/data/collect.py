@@ -11,7 +11,10 @@ episode / frame indices. A world's episode ends at the step after which ``metric
 or at ``done`` / the horizon without success (dropped). Each kept episode stores one sampled *training*
 paraphrase as its task description and the task name in ``annotation.human.task_name``. ``--encode-threads``
 (default: one per core) records the worlds' frames of each step in parallel (the same files); ``--preset`` is
-libx264's speed preset (ultrafast: less host time per frame, more bytes).
+libx264's speed preset (ultrafast: less host time per frame, more bytes). ``--perturb`` / ``--perturb-arm``
+(DART-style recovery data): the env steps the expert's action plus a random offset held for ``PERTURB_HOLD`` steps
+while the dataset records the expert's own action, so the demonstrations include states off the expert's path
+with the action that leads back.
 
 Resumable (dem_jax/data/collect_loop.py): a re-run continues from the episodes already committed and never
 repeats a batch; ``--max-minutes`` ends a run early on purpose (no batch starts after it, the summaries print).
@@ -34,17 +37,40 @@ from dem_jax.data.collect_loop import GIVE_UP, GaveUp, collect_env
 from dem_jax.data.lerobot import FORMATS
 from dem_jax.data.video import PRESETS
 
+PERTURB_HOLD = 10   # control steps (0.5 s) a --perturb offset is held before the next is drawn
+
+
+def perturbed(expert_act, base: float, arm: float, hold: int = PERTURB_HOLD):
+    """``act(state, key) -> (recorded, executed)`` for :func:`dem_jax.data.recording.record_batch`: recorded is
+    ``expert_act``'s action [N, 12]; executed adds N(0, base^2) to the base velocities (0:3) and N(0, arm^2) to the
+    ee position delta (5:8), in action units, clipped to [-1, 1]. Each world's offset is drawn from its own seed
+    and ``step // hold`` (constant for ``hold`` steps), so a re-run perturbs the same way."""
+    import jax
+    import jax.numpy as jnp
+    scale = jnp.zeros(12).at[0:3].set(base).at[5:8].set(arm)
+
+    def act(state, key):
+        a = jnp.asarray(expert_act(state, key))
+        keys = jax.vmap(lambda s, t: jax.random.fold_in(jax.random.PRNGKey(s), t // hold))(
+            state.info["seed"], state.info["step"])
+        noise = jax.vmap(lambda k: jax.random.normal(k, (12,)))(keys) * scale
+        return a, a.at[:, 0:3].set(jnp.clip(a[:, 0:3] + noise[:, 0:3], -1, 1)).at[:, 5:8].set(
+            jnp.clip(a[:, 5:8] + noise[:, 5:8], -1, 1))
+    return act
+
 
 def collect(tasks: list[str], out: str | Path, *, episodes: int, resolution: int, num_worlds: int,
             mixed: bool = True, seed: int = 0, crf: int = 10, pix_fmt: str = "auto", preset: str = "veryfast",
             max_batches: int | None = None, max_minutes: float | None = None, patience: float = 2.0,
             give_up: int = GIVE_UP, encode_threads: int = 0, progress: bool = True,
-            stop: threading.Event | None = None, dataset_format: str | None = None) -> list[dict]:
+            stop: threading.Event | None = None, dataset_format: str | None = None, perturb: float = 0.0,
+            perturb_arm: float = 0.0) -> list[dict]:
     """Collect ``episodes`` demonstrations of each of ``tasks`` (names in ``envs.TASKS``) into ``<out>/<Task>``.
 
     ``mixed``: one env over all tasks with ``num_worlds`` worlds in all (else one env per task, ``num_worlds``
     each, one task after another). ``resolution``: camera images S x S px. ``max_minutes``: no batch starts after
     this many minutes (then ``stop``, if given, is set). ``encode_threads``: recording threads (0: one per core).
+    ``perturb`` / ``perturb_arm``: :func:`perturbed`'s offsets (0: the expert's actions are stepped as recorded).
     The rest: :func:`collect_env`'s.
     Returns one summary per collected task (tasks left unstarted by ``max_minutes`` have none). Raises
     :class:`GaveUp` when a task's expert keeps failing (the episodes kept so far are saved).
@@ -73,7 +99,9 @@ def collect(tasks: list[str], out: str | Path, *, episodes: int, resolution: int
                 break
             env = envs.make(names if mixed else names[0], num_worlds=num_worlds, resolution=resolution,
                             render=True)
-            summaries += collect_env(names, env, jax.jit(envs.expert(env).act), out, episodes, resolution,
+            act = envs.expert(env).act
+            act = jax.jit(perturbed(act, perturb, perturb_arm) if perturb or perturb_arm else act)
+            summaries += collect_env(names, env, act, out, episodes, resolution,
                                      mixed=mixed, task_id=list(envs.TASKS).index(names[0]), **kw)
             for s in summaries[-len(names):]:
                 if progress:
@@ -120,6 +148,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--give-up", type=int_at_least(0), default=GIVE_UP,
                    help="fail once a task's last N episodes (whole batches) kept none: its expert does not solve "
                         "it here (the episodes kept before stay; 0: never)")
+    p.add_argument("--perturb", type=float_at_least(0.0), default=0.0,
+                   help="std of a random offset (action units: m/s, x1.5 rad/s for yaw) added to the base "
+                        "velocities the env steps, held for 10 steps; the recorded action stays the expert's")
+    p.add_argument("--perturb-arm", type=float_at_least(0.0), default=0.0,
+                   help="the same for the ee position delta (1.0 = 5 cm per step)")
     p.add_argument("--encode-threads", type=int_at_least(0), default=0,
                    help="threads recording the worlds' frames of a step in parallel (0: one per CPU core; "
                         "1: one world after another; the same files either way)")
@@ -137,7 +170,8 @@ def main(argv=None) -> int:
                             num_worlds=args.num_worlds, mixed=not args.per_task, seed=args.seed, crf=args.crf,
                             pix_fmt=args.pix_fmt, preset=args.preset, max_batches=args.max_batches,
                             max_minutes=args.max_minutes, patience=args.patience, give_up=args.give_up,
-                            encode_threads=args.encode_threads, stop=timed_out, dataset_format=args.format)
+                            encode_threads=args.encode_threads, stop=timed_out, dataset_format=args.format,
+                            perturb=args.perturb, perturb_arm=args.perturb_arm)
     except GaveUp as e:
         print(f"dem_jax.data.collect: {e}", file=sys.stderr)
         return 1

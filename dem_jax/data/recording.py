@@ -26,7 +26,8 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
     Args:
         env: the `envs` contract (docs/interfaces.md): ``step(state, action)``, ``horizon``, ``instruction(state)``;
             ``state.obs["images"]`` uint8 [N, 2, H, W, 3], ``state.obs["state"]`` float [N, 16].
-        act: ``act(state, key) -> action [N, 12]`` (the expert, jitted by the caller); step t uses
+        act: ``act(state, key) -> action [N, 12]`` (the expert, jitted by the caller), or ``-> (recorded,
+            executed)``: the action stored and the one stepped (:func:`dem_jax.data.collect.perturbed`); step t uses
             ``fold_in(act_key, t)``.
         world_tasks: each world's task (N names); writers: {task: DatasetWriter}.
         max_keep: {task: episodes to commit at most} (successes beyond it are dropped).
@@ -58,11 +59,12 @@ def record_batch(env, act, state, act_key, world_tasks: list[str], writers: dict
 
     def dispatch(s, t):  # step t's inputs' transfers to the host and the step itself, all asynchronous
         action = act(s, jax.random.fold_in(act_key, t))
+        action, executed = action if isinstance(action, tuple) else (action, action)
         inputs = (s.obs["images"], s.obs["state"], action)
         for x in inputs:
             if hasattr(x, "copy_to_host_async"):  # a jax array (a test's env may hand numpy arrays)
                 x.copy_to_host_async()
-        return inputs, env.step(s, action)
+        return inputs, env.step(s, executed)
 
     t_sim = time.perf_counter()
     inputs, nxt = dispatch(state, 0)

@@ -131,4 +131,5 @@ def generate_demos(config, tasks: list[str]) -> None:
     mixed = bool(c.get("mixed", True))   # one env for all tasks: num_worlds per task, all in one batch
     collect(list(tasks), d.dataset_dir, episodes=int(c.episodes_per_task), resolution=int(d.image_size),
             num_worlds=int(c.num_worlds) * (len(tasks) if mixed else 1), mixed=mixed, seed=int(c.seed),
-            preset=str(c.get("preset", "veryfast")), pix_fmt=str(c.get("pix_fmt", "auto")))
+            preset=str(c.get("preset", "veryfast")), pix_fmt=str(c.get("pix_fmt", "auto")),
+            perturb=float(c.get("perturb", 0.0)), perturb_arm=float(c.get("perturb_arm", 0.0)))

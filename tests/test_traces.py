@@ -1,0 +1,41 @@
+"""benchmarks/nav_trace.py on the scripted expert: the per-step host-loop rollout (dem_jax.evaluation.trace) and the
+tool's reading of it (the target, where each episode ends, whether the target was in view, the failure phase)."""
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dem_jax.evaluation.trace import rollout
+from envs.tasks.navigate_kitchen import NAMES
+
+
+def test_rollout_needs_one_source():
+    with pytest.raises(ValueError, match="exactly one"):
+        rollout("NavigateKitchen", lambda ctx, d, info: d.qpos, episodes=1, max_steps=1)
+
+
+def test_nav_trace_expert(tmp_path, monkeypatch):
+    out = tmp_path / "trace.json"
+    monkeypatch.setattr(sys, "argv", ["nav_trace.py", "--expert", "--episodes", "3", "--max-steps", "60",
+                                      "--json", str(out)])
+    with pytest.raises(SystemExit) as e:
+        runpy.run_path(str(Path(__file__).resolve().parents[1] / "benchmarks/nav_trace.py"), run_name="__main__")
+    assert e.value.code == 0
+    rep = json.loads(out.read_text())
+    assert rep["phases"]["success"] == 3, rep["episodes"]   # the expert solves NavigateKitchen in 12-50 steps
+    pose, goal = np.asarray(rep["trace"]["pose"]), np.asarray(rep["trace"]["goal"])
+    assert pose.shape[:2] == (3, 61) and goal.shape == (3, 3)   # base x, y (m), yaw (rad), ...
+    for r in rep["episodes"]:
+        assert r["ends_at"] == r["target"] != r["start"]   # it ends in front of the named fixture, not the first
+        assert r["final_m"] < 0.2 < r["start_dist_m"] and r["base_mode_frac"] == 1.0
+        assert isinstance(r["target_in_view_at_start"], bool)
+        d = np.linalg.norm(pose[r["episode"], :r["steps"] + 1, :2] - goal[r["episode"], :2], axis=1)
+        assert d[-1] == pytest.approx(r["final_m"], abs=1e-3)
+    seen = np.asarray(rep["trace"]["fixture_in_view"])
+    assert seen.shape == (3, 61, 5)
+    for r in rep["episodes"]:   # parked in front of the target, facing the wall: it is in view, the far end is not
+        at_end = seen[r["episode"], r["steps"]]
+        assert at_end[NAMES.index(r["target"])] and at_end.sum() < 5, at_end
