@@ -15,14 +15,13 @@ success. The failure phase: ``approach`` (never inside the loose window), ``gras
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import numpy as np
 
 import dem_jax  # noqa: F401  (XLA flags before jax starts)
-from dem_jax.evaluation.trace import plot_traces, rollout_args, trace_parser
+from dem_jax.evaluation.trace import phase_summary, plot_traces, rollout_args, save_trace, trace_parser
 
 TIGHT = np.array([0.006, 0.010, 0.025])   # the expert's closing window |err| per axis (m)
 LOOSE = np.array([0.015, 0.020, 0.040])   # its looser window while the fingers close (m)
@@ -67,9 +66,8 @@ def main(argv=None) -> int:
                      "steps_in_grasp_window": int(tight.sum()), "steps_in_loose_window": int(loose.sum()),
                      "closed_in_loose_window": bool((c & loose).any()), "held_steps": int(held.sum()),
                      "max_opening": round(float(o.max()), 3)})
-    phases = {p: sum(r["phase"] == p for r in rows) for p in ("approach", "grasp", "pull", "success")}
-    print(f"OpenDrawer, {src}: {a.episodes} episodes at {res}^2, replan {replan}, {a.max_steps} steps max "
-          f"({time.perf_counter() - t0:.0f} s)")
+    phases = phase_summary("OpenDrawer", a, src, res, replan, time.perf_counter() - t0, rows,
+                           ("approach", "grasp", "pull", "success"))
     print(f"  {'ep':>3} {'phase':<9}{'closest':>8}  {'err x/y/z (mm)':<20}{'in grasp':>9}{'in loose':>9}"
           f"{'closed':>7}{'held':>6}{'opened':>7}")
     for r in rows:
@@ -79,12 +77,9 @@ def main(argv=None) -> int:
               f"{'yes' if r['closed_in_loose_window'] else 'no':>7}{r['held_steps']:>6}{r['max_opening']:>7.2f}")
     print(f"  failure phase: {phases}; median closest approach "
           f"{np.median([r['closest_mm'] for r in rows]):.1f} mm")
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"source": src, "resolution": res, "replan": replan, "max_steps": a.max_steps,
-                       "phases": phases, "episodes": rows,
-                       "trace": {"err_mm": np.round(err * 1e3, 1).tolist(), "gap_mm": np.round(gap * 1e3, 1).tolist(),
-                                 "opening": np.round(opening, 3).tolist(), "close": close.astype(int).tolist()}}, f)
+    save_trace(a, src, res, replan, phases, rows,
+               {"err_mm": np.round(err * 1e3, 1).tolist(), "gap_mm": np.round(gap * 1e3, 1).tolist(),
+                "opening": np.round(opening, 3).tolist(), "close": close.astype(int).tolist()})
     if a.plot:
         plot_traces(a.plot, [np.linalg.norm(err[i, :end[i]], axis=1) * 1e3 for i in range(a.episodes)],
                     [r["success"] for r in rows], "|ee - handle bar| (mm)", f"OpenDrawer, {src}",

@@ -15,14 +15,13 @@ over the last 50 steps. The failure phase: ``success``; ``aligning`` (inside 0.2
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import numpy as np
 
 import dem_jax  # noqa: F401  (XLA flags before jax starts)
-from dem_jax.evaluation.trace import plot_traces, rollout_args, trace_parser
+from dem_jax.evaluation.trace import phase_summary, plot_traces, rollout_args, save_trace, trace_parser
 
 RADIUS, COS_YAW = 0.20, 0.98   # NavigateKitchen.success
 TAIL = 50                      # steps at the end whose commanded speed is averaged
@@ -90,27 +89,23 @@ def main(argv=None) -> int:
                      "final_m": round(float(d[-1]), 3),
                      "base_mode_frac": round(float((acts[i, :e, 4] >= 0.5).mean()), 3),
                      "tail_speed": round(float(np.abs(tail[:, 0:3]).mean()), 3)})
-    phases = {p: sum(r["phase"] == p for r in rows) for p in ("short", "wrong", "aligning", "success")}
-    print(f"NavigateKitchen, {src}: {a.episodes} episodes at {res}^2, replan {replan}, {a.max_steps} steps max "
-          f"({time.perf_counter() - t0:.0f} s)")
+    phases = phase_summary("NavigateKitchen", a, src, res, replan, time.perf_counter() - t0, rows,
+                           ("short", "wrong", "aligning", "success"))
     print(f"  {'ep':>3} {'phase':<9}{'start':>15}{'target':>15}{'ends at':>15}{'seen':>5}{'d0':>6}{'closest':>8}"
           f"{'yaw':>6}{'final':>7}{'base':>6}{'speed':>7}")
     for r in rows:
         print(f"  {r['episode']:>3} {r['phase']:<9}{r['start']:>15}{r['target']:>15}{r['ends_at']:>15}"
               f"{'yes' if r['target_in_view_at_start'] else 'no':>5}{r['start_dist_m']:>6.2f}{r['closest_m']:>8.2f}"
-              f"{r['yaw_err_at_closest_deg']:>6.1f}{r['final_m']:>7.2f}{r['base_mode_frac']:>6.2f}{r['tail_speed']:>7.3f}")
+              f"{r['yaw_err_at_closest_deg']:>6.1f}{r['final_m']:>7.2f}{r['base_mode_frac']:>6.2f}"
+              f"{r['tail_speed']:>7.3f}")
     print(f"  failure phase: {phases}; median closest approach {np.median([r['closest_m'] for r in rows]):.2f} m")
     for v in (True, False):
         sub = [r for r in rows if r["target_in_view_at_start"] == v]
         print(f"  target {'in' if v else 'out of'} the scene camera's view at the start: "
               f"{sum(r['success'] for r in sub)}/{len(sub)} successes")
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"source": src, "resolution": res, "replan": replan, "max_steps": a.max_steps,
-                       "phases": phases, "episodes": rows,
-                       "trace": {"pose": np.round(pose, 3).tolist(), "goal": np.round(goal, 3).tolist(),
-                                 "base_mode": (acts[:, :, 4] >= 0.5).astype(int).tolist(),
-                                 "fixture_in_view": seen.astype(int).tolist()}}, f)
+    save_trace(a, src, res, replan, phases, rows,
+               {"pose": np.round(pose, 3).tolist(), "goal": np.round(goal, 3).tolist(),
+                "base_mode": (acts[:, :, 4] >= 0.5).astype(int).tolist(), "fixture_in_view": seen.astype(int).tolist()})
     if a.plot:
         plot_traces(a.plot, [dist[i, :end[i] + 1] for i in range(a.episodes)], [r["success"] for r in rows],
                     "|base - target stand pose| xy (m)", f"NavigateKitchen, {src}", RADIUS, "success radius (0.20 m)")

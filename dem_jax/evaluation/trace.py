@@ -106,3 +106,22 @@ def plot_traces(path: str, curves, success, ylabel: str, title: str, line: float
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def phase_summary(task: str, a, src: str, res: int, replan: int, seconds: float, rows: list[dict],
+                  order: tuple[str, ...]) -> dict[str, int]:
+    """Episodes per failure phase ({phase: count} in ``order``, from each row's "phase"), after printing the run's
+    headline (task, source, episodes, resolution, replan, step cap, seconds)."""
+    print(f"{task}, {src}: {a.episodes} episodes at {res}^2, replan {replan}, {a.max_steps} steps max "
+          f"({seconds:.0f} s)")
+    return {p: sum(r["phase"] == p for r in rows) for p in order}
+
+
+def save_trace(a, src: str, res: int, replan: int, phases: dict, rows: list[dict], trace: dict) -> None:
+    """Write the per-episode ``rows`` and per-step ``trace`` arrays to ``a.json`` (if given), with the run's
+    settings."""
+    if a.json:
+        import json
+        with open(a.json, "w") as f:
+            json.dump({"source": src, "resolution": res, "replan": replan, "max_steps": a.max_steps,
+                       "phases": phases, "episodes": rows, "trace": trace}, f)
