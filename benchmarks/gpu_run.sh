@@ -65,6 +65,7 @@ copy_out() {  # copy_out NAME: job NAME's log and output files (so far) -> $OUT
   tail -c 20000 /root/work/"$1".log > "$OUT/$1.log"
   [ "$1" = e2e ] && cp /root/mid/metrics.jsonl "$OUT/mid_metrics.jsonl" 2>/dev/null  # the curve so far (run M lost it)
   [ -d /root/ev/tasks ] && tar czf "$OUT/eval_tasks.tgz" -C /root ev/tasks 2>/dev/null  # the tasks finished so far
+  [ -d /root/mid/eval/tasks ] && tar czf "$OUT/e2e_eval_tasks.tgz" -C /root/mid eval/tasks 2>/dev/null  # e2e's too
 }
 poll() {  # poll NAME SECONDS: wait for job NAME, copying its outputs to $OUT every 30 s (a cut-off call keeps them)
   for ((i = 0; i < $2; i += 5)); do [ -e /root/work/"$1".done ] && break; sleep 5; ((i % 30 == 0)) && copy_out "$1"; done

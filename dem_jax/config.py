@@ -39,6 +39,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.state_dim = 16           # proprio dimension
     c.data.action_dim = 12          # action dimension
     c.data.num_workers = 2          # lerobot loader: video decode threads
+    c.data.keep_decoded_gb = 4.0    # lerobot loader: decoded frames kept across epochs [GB] (a dataset that fits
+    #                                 is decoded once; 0 = decode every epoch)
     c.data.generate_if_missing = False    # collect demos with the scripted experts if dataset_dir is absent
     c.data.collect = ml_collections.ConfigDict()
     c.data.collect.episodes_per_task = 50  # demonstrations per task when generating

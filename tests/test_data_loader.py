@@ -121,3 +121,23 @@ def test_stats_pooled_over_datasets(two_datasets):
     np.testing.assert_allclose(st["mean"], allact.mean(0), atol=1e-6)
     np.testing.assert_allclose(st["std"], allact.std(0, ddof=1), atol=1e-6)
     assert st["constant"][4] and not st["constant"][0]
+
+
+def test_decoded_episodes_are_kept_across_epochs(two_datasets):
+    """With room to keep them, every episode is decoded once over three epochs and the batches are those of a
+    loader that decodes anew each epoch; with room for one episode, later epochs decode again."""
+    kw = dict(batch_size=3, horizon=4, seed=5, shard_episodes=2, num_workers=2)
+    with DataLoader(two_datasets, keep_gb=1.0, **kw) as kept, DataLoader(two_datasets, keep_gb=0, **kw) as fresh:
+        n = 3 * kept.batches_per_epoch + 1  # into the fourth epoch
+        for _ in range(n):
+            a, b = next(kept), next(fresh)
+            for k in ("images", "state", "actions", "action_mask", "task_index", "frame_index"):
+                np.testing.assert_array_equal(a[k], b[k])
+        assert kept.decoded == len(kept.episodes)
+        assert fresh.decoded >= 3 * len(fresh.episodes)
+    one = int(max(e[2] for e in kept.episodes)) * 2 * 16 * 16 * 3 / 1e9  # the longest episode's frames [GB]
+    with DataLoader(two_datasets, keep_gb=one, **kw) as small:
+        for _ in range(2 * small.batches_per_epoch + 1):
+            next(small)
+        assert small.decoded > len(small.episodes)
+        assert small._kept_total <= one * 1e9 and len(small._kept) >= 1

@@ -4,8 +4,10 @@ Sampling (deterministic given ``seed``, independent of worker timing): every epo
 frame of every episode exactly once. Episode order is a permutation drawn from ``(seed, epoch)``;
 consecutive groups of ``shard_episodes`` episodes form a *shard*, whose frames are visited in a
 permutation drawn from ``(seed, epoch, shard)``. Worker threads decode whole episodes (parquet +
-every camera's mp4, resized by libswscale) for the current and the next ``prefetch`` shards, so each
-decoded frame is used once and decoding overlaps training. The position (epoch, cursor) is saved
+every camera's mp4, resized by libswscale) for the current and the next ``prefetch`` shards, so decoding
+overlaps training. Decoded episodes are kept for later epochs up to ``keep_gb`` GB (least recently used
+dropped first): a dataset that fits is decoded once, not once per epoch (the README job's 120 episodes
+were decoded ~33 times in 5000 steps, a 2-4 s stall at every epoch start). The position (epoch, cursor) is saved
 and restored with ``state_dict`` / ``load_state_dict``; the last incomplete batch of an epoch is
 dropped.
 
@@ -47,13 +49,15 @@ class DataLoader:
         shard_episodes: episodes per shard (more = better mixed batches, more memory); None sizes
             shards so that the decoded current + ``prefetch`` shards take about ``cache_gb`` GB.
         prefetch: shards decoded ahead of the current one.
+        keep_gb: decoded episodes kept across epochs, in GB of frames (0: decode every epoch anew).
     Raises DatasetError (one line, naming file and field) for missing files or features, an empty dataset, unknown
     cameras, a state / action that is not 16- / 12-D.
     """
 
     def __init__(self, datasets, batch_size: int, horizon: int = 16, image_size: int | None = None,
                  cameras=DEFAULT_CAMERAS, seed: int = 0, num_workers: int = 2,
-                 shard_episodes: int | None = None, prefetch: int = 1, cache_gb: float = 2.0):
+                 shard_episodes: int | None = None, prefetch: int = 1, cache_gb: float = 2.0,
+                 keep_gb: float = 4.0):
         if isinstance(datasets, (str, os.PathLike, LeRobotDataset)):
             datasets = [datasets]
         self.datasets = [d if isinstance(d, LeRobotDataset) else open_dataset(d) for d in datasets]
@@ -92,8 +96,13 @@ class DataLoader:
                          for di, d in enumerate(self.datasets) for i, row in enumerate(d.episodes)]
         self._lengths = np.array([e[2] for e in self.episodes], np.int64)
         self.num_frames = int(self._lengths.sum())
+        frame_bytes = len(self.cameras) * self.image_size ** 2 * 3
+        self._episode_bytes = self._lengths * frame_bytes
+        self._keep_bytes = max(0.0, float(keep_gb)) * 1e9
+        self._kept: OrderedDict[int, Future] = OrderedDict()  # decoded episodes kept for later epochs (LRU)
+        self._kept_total = 0
+        self.decoded = 0  # episodes submitted for decoding so far
         if shard_episodes is None:
-            frame_bytes = len(self.cameras) * self.image_size ** 2 * 3
             per_episode = frame_bytes * self.num_frames / len(self.episodes)
             shard_episodes = max(4, int(cache_gb * 1e9 / ((1 + self.prefetch) * per_episode)))
         self.shard_episodes = int(shard_episodes)
@@ -148,13 +157,32 @@ class DataLoader:
             if shard >= len(offsets) - 1:
                 return []
             eps = order[shard * self.shard_episodes:(shard + 1) * self.shard_episodes]
-            self._shards[key] = [self._pool.submit(self._load_episode, int(e)) for e in eps]
+            self._shards[key] = [self._episode(int(e)) for e in eps]
         return self._shards[key]
 
+    def _episode(self, e: int) -> Future:
+        """The decode of episode ``e``: a kept one, else a new one (kept while ``keep_gb`` allows)."""
+        f = self._kept.get(e)
+        if f is not None:
+            self._kept.move_to_end(e)
+            return f
+        f = self._pool.submit(self._load_episode, e)
+        self.decoded += 1
+        size = int(self._episode_bytes[e])
+        if size <= self._keep_bytes:
+            self._kept[e] = f
+            self._kept_total += size
+            while self._kept_total > self._keep_bytes:  # never drops ``e`` itself: it alone fits
+                old, _ = self._kept.popitem(last=False)
+                self._kept_total -= int(self._episode_bytes[old])
+        return f
+
     def _evict_before(self, key: tuple[int, int]) -> None:
+        kept = {id(f) for f in self._kept.values()}
         for k in [k for k in self._shards if k < key]:
             for f in self._shards.pop(k):
-                f.cancel()
+                if id(f) not in kept:
+                    f.cancel()
 
     # ---- iteration ---------------------------------------------------------------------------
     def __iter__(self):
@@ -239,6 +267,7 @@ class DataLoader:
 
     def close(self) -> None:
         """Stop the decode threads."""
+        self._kept.clear()
         self._evict_before((1 << 62, 0))
         self._pool.shutdown(wait=True, cancel_futures=True)
 

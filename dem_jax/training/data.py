@@ -70,7 +70,7 @@ def _lerobot(config, per_process_batch: int, workdir=None):
     # Multi-host: each process draws its own permutation (seed offset by the process index).
     source = DataLoader([str(p) for p in dataset_dirs(config)], batch_size=per_process_batch, horizon=d.chunk,
                         image_size=d.image_size, seed=config.seed + 7919 * jax.process_index(),
-                        num_workers=d.num_workers)
+                        num_workers=d.num_workers, keep_gb=float(d.keep_decoded_gb))
     if len(source.cameras) != d.num_cameras:
         raise ValueError(f"data.num_cameras={d.num_cameras} but the loader yields {len(source.cameras)} cameras")
     instructions = list(source.instructions)
