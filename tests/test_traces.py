@@ -1,5 +1,6 @@
-"""benchmarks/nav_trace.py on the scripted expert: the per-step host-loop rollout (dem_jax.evaluation.trace) and the
-tool's reading of it (the target, where each episode ends, whether the target was in view, the failure phase)."""
+"""benchmarks/nav_trace.py and faucet_trace.py on the scripted expert: the per-step host-loop rollout
+(dem_jax.evaluation.trace) and each tool's reading of it (nav: the target, where each episode ends, whether the
+target was in view; faucet: the approach to the lever's contact point and its angle; the failure phase)."""
 import json
 import runpy
 import sys
@@ -10,6 +11,8 @@ import pytest
 
 from dem_jax.evaluation.trace import rollout
 from envs.tasks.navigate_kitchen import NAMES
+
+ON_ = 0.40   # TurnOnSinkFaucet.success: lever angle in (0.40, pi)
 
 
 def test_rollout_needs_one_source():
@@ -39,3 +42,26 @@ def test_nav_trace_expert(tmp_path, monkeypatch):
     for r in rep["episodes"]:   # parked in front of the target, facing the wall: it is in view, the far end is not
         at_end = seen[r["episode"], r["steps"]]
         assert at_end[NAMES.index(r["target"])] and at_end.sum() < 5, at_end
+
+
+def test_faucet_trace_expert(tmp_path, monkeypatch):
+    """The expert reaches the contact point, pushes from on the lever and turns it past 0.40 rad in every episode;
+    the trace's geometry agrees with the rows (the closest xy approach is the contact-point error's minimum)."""
+    out = tmp_path / "faucet.json"
+    monkeypatch.setattr(sys, "argv", ["faucet_trace.py", "--expert", "--episodes", "3", "--max-steps", "150",
+                                      "--json", str(out)])
+    with pytest.raises(SystemExit) as e:
+        runpy.run_path(str(Path(__file__).resolve().parents[1] / "benchmarks/faucet_trace.py"), run_name="__main__")
+    assert e.value.code == 0
+    rep = json.loads(out.read_text())
+    assert rep["phases"]["success"] == 3, rep["episodes"]
+    err, angle = np.asarray(rep["trace"]["err_mm"]), np.asarray(rep["trace"]["angle"])
+    assert err.shape == (3, 150, 3) and angle.shape == (3, 150)
+    for r in rep["episodes"]:
+        i, n = r["episode"], r["steps"]
+        assert r["steps_on_lever"] > 0 and r["closest_xy_mm"] < 30 < r["start_xy_mm"]
+        assert r["base_moved_m"] < 0.01 and r["base_mode_frac"] == 0.0   # the expert's arm alone turns it
+        assert ON_ < r["max_angle"] < np.pi and angle[i, n - 1] > ON_   # the step that succeeded
+        xy = np.linalg.norm(err[i, :n, :2], axis=1)
+        assert xy.min() == pytest.approx(r["closest_xy_mm"], abs=0.2)
+
