@@ -20,14 +20,19 @@ def test_rollout_needs_one_source():
         rollout("NavigateKitchen", lambda ctx, d, info: d.qpos, episodes=1, max_steps=1)
 
 
-def test_nav_trace_expert(tmp_path, monkeypatch):
-    out = tmp_path / "trace.json"
-    monkeypatch.setattr(sys, "argv", ["nav_trace.py", "--expert", "--episodes", "3", "--max-steps", "60",
+def _run_expert(tool: str, max_steps: int, tmp_path, monkeypatch) -> dict:
+    """``benchmarks/<tool>.py --expert`` on 3 episodes of ``max_steps``: its JSON report (it must exit 0)."""
+    out = tmp_path / f"{tool}.json"
+    monkeypatch.setattr(sys, "argv", [f"{tool}.py", "--expert", "--episodes", "3", "--max-steps", str(max_steps),
                                       "--json", str(out)])
     with pytest.raises(SystemExit) as e:
-        runpy.run_path(str(Path(__file__).resolve().parents[1] / "benchmarks/nav_trace.py"), run_name="__main__")
+        runpy.run_path(str(Path(__file__).resolve().parents[1] / f"benchmarks/{tool}.py"), run_name="__main__")
     assert e.value.code == 0
-    rep = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+def test_nav_trace_expert(tmp_path, monkeypatch):
+    rep = _run_expert("nav_trace", 60, tmp_path, monkeypatch)
     assert rep["phases"]["success"] == 3, rep["episodes"]   # the expert solves NavigateKitchen in 12-50 steps
     pose, goal = np.asarray(rep["trace"]["pose"]), np.asarray(rep["trace"]["goal"])
     assert pose.shape[:2] == (3, 61) and goal.shape == (3, 3)   # base x, y (m), yaw (rad), ...
@@ -47,13 +52,7 @@ def test_nav_trace_expert(tmp_path, monkeypatch):
 def test_faucet_trace_expert(tmp_path, monkeypatch):
     """The expert reaches the contact point, pushes from on the lever and turns it past 0.40 rad in every episode;
     the trace's geometry agrees with the rows (the closest xy approach is the contact-point error's minimum)."""
-    out = tmp_path / "faucet.json"
-    monkeypatch.setattr(sys, "argv", ["faucet_trace.py", "--expert", "--episodes", "3", "--max-steps", "150",
-                                      "--json", str(out)])
-    with pytest.raises(SystemExit) as e:
-        runpy.run_path(str(Path(__file__).resolve().parents[1] / "benchmarks/faucet_trace.py"), run_name="__main__")
-    assert e.value.code == 0
-    rep = json.loads(out.read_text())
+    rep = _run_expert("faucet_trace", 150, tmp_path, monkeypatch)
     assert rep["phases"]["success"] == 3, rep["episodes"]
     err, angle = np.asarray(rep["trace"]["err_mm"]), np.asarray(rep["trace"]["angle"])
     assert err.shape == (3, 150, 3) and angle.shape == (3, 150)
