@@ -48,7 +48,7 @@ def _mid(c):
     c.data.tasks = MID_TASKS
     c.data.image_size = 128
     c.data.num_workers = 8
-    c.data.keep_decoded_gb = 48.0     # every decoded frame kept (18 x 50 episodes at 128^2: ~15 GB of the host's 128)
+    c.data.keep_decoded_gb = 48.0     # decoded frames kept across epochs [GB] (the GPU host has 128 GB; run P: no stall)
     c.data.generate_if_missing = True
     c.data.collect.episodes_per_task = 50
     c.data.collect.num_worlds = 64
