@@ -178,8 +178,11 @@ class DataLoader:
         return f
 
     def _evict_before(self, key: tuple[int, int]) -> None:
+        old = [k for k in self._shards if k < key]
+        if not old:  # every step asks; only a shard change has something to drop
+            return
         kept = {id(f) for f in self._kept.values()}
-        for k in [k for k in self._shards if k < key]:
+        for k in old:
             for f in self._shards.pop(k):
                 if id(f) not in kept:
                     f.cancel()
