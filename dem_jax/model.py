@@ -92,7 +92,8 @@ class DEMModel:
 
         ``compute_dtype``: one compute dtype for vision and head (inference); None = the training dtypes
         ``model.vision_dtype`` / ``model.head_dtype``. ``vision_impl``: ConvNeXt implementation switches
-        (``depthwise``, ``downsample``, ``folded``: same params, see :func:`dem_jax.vision.build_vision`).
+        (``depthwise``, ``downsample``, ``folded``: same params, see :func:`dem_jax.vision.build_vision`; None:
+        ``model.vision_depthwise``).
         ``language``: an already built encoder to share (else built from ``model.language*``); ``task_names``:
         the instruction list of a ``one_hot`` encoder.
         """
@@ -100,7 +101,7 @@ class DEMModel:
         m, d = cfg["model"], cfg["data"]
         vdt = dtype(compute_dtype or m["vision_dtype"])
         hdt = dtype(compute_dtype or m["head_dtype"])
-        impl = dict(vision_impl or {})
+        impl = dict(vision_impl or {"depthwise": m["vision_depthwise"]})
         if not m["vision"].startswith(("dinov3_convnext", "convnext")):  # ConvNeXt switches; folding a ViT raises
             impl = {"folded": True} if impl.get("folded") else {}
         vision = build_vision(m["vision"], d["image_size"], dtype=vdt, out_stage=m["vision_out_stage"], **impl)

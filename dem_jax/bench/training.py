@@ -50,7 +50,7 @@ def run_bench(config, steps: int = 10, warmup: int = 2) -> dict:
             "first_step_s (compile+run)": round(compile_s, 2), "step_ms_mean": round(1e3 * times.mean(), 2),
             "step_ms_median": round(1e3 * float(np.median(times)), 2), "step_ms_min": round(1e3 * times.min(), 2),
             "samples_per_s": round(config.batch_size / float(np.median(times)), 2),
-            "params_per_group": trainer.count_by_group(params, parts["model"].labels),
+            "params_per_group": trainer.count_by_group(params, parts["labels"]),
             "loss_last": float(m["loss"])}
 
 
