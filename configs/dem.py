@@ -13,9 +13,10 @@ ImageNet EfficientNet-Lite0 tower PyPI ships). Ablation rows live in ``configs/a
 """
 from dem_jax.config import base_config
 
-# the README job's two tasks: a lever and language-named navigation, what 60 kitchens at 64^2 teach (faucet 8-10/16,
-# navigation 6-8/16 with successes in 4 of its 5 named targets); OpenDrawer, the tasks before 2026-12-24, stayed at
-# 0-2/16 in every CPU run: its grasp needs ~1 cm sideways, which 60 kitchens cannot teach (docs/learning.md R6, R7)
+# the README job's two tasks: a lever and language-named navigation, what 60 kitchens at 64^2 teach (faucet 36/48,
+# navigation 29/48 with successes in all 5 of its named targets, R12); OpenDrawer, the tasks before 2026-12-24,
+# stayed at 0-2/16 in every CPU run: its grasp needs ~1 cm sideways, which 60 kitchens cannot teach
+# (docs/learning.md R6, R7)
 TINY_TASKS = ("TurnOnSinkFaucet", "NavigateKitchen")
 # every implemented task (envs.TASKS; a test keeps them equal)
 MID_TASKS = ("OpenDrawer", "TurnOnSinkFaucet", "TurnOnMicrowave", "NavigateKitchen", "PickPlaceCounterToCabinet",
@@ -57,7 +58,10 @@ def _mid(c):
     c.model.head_size = "small"
     _budget_recipe(c)
     c.data.augment_shift = 8          # +-8 px at 128^2 (the tiny run's +-4 px at 64^2)
-    c.total_steps = 5_000             # what 10 minutes of an H100 hold at batch 64: the schedule ends with the run
+    c.batch_size = 128                # NVIDIA H200 run Q (train.py, synthetic batches): 25.2 steps/s against 17.5 at
+    #                                   batch 64, so twice the samples per step cost no time (docs/learning.md R12)
+    c.total_steps = 8_000             # 3.2x run P's 5000 x 64 samples in about its 5.4 min of steps (run Q's rate);
+    #                                   not yet measured in closed loop
     c.max_minutes = 11.0
     c.optim.head_lr = 5e-4            # a 384-d, 8-block head: half the tiny head's rate, with a warmup (not yet
     #                                   measured: run M's GPU lease was lost, docs/learning.md)
@@ -109,11 +113,14 @@ def _tiny(c):
     #                                     renders 9.4 dB PSNR against the clean frames the evaluation renders
     c.model.vision = "convnext_test"
     c.model.vision_dtype = "float32"   # bf16 is emulated (slow) on CPU
+    c.model.vision_depthwise = "taps"  # 2-core CPU train step 107-122 ms against 151-225 for the grouped conv (R12)
     c.model.language = "minilm"
     c.model.head_size = "custom"
     c.model.head_dim = 128
     c.model.head_depth = 2
     c.model.head_heads = 4
+    c.model.replan_every = 2           # 2 of each 16-action chunk per call: faucet 36/48 and navigation 29/48 against
+    #                                    29/48 and 27/48 at 8 (the same checkpoint and kitchens; docs/learning.md R12)
     _budget_recipe(c)
     c.optim.head_lr = 1e-3             # 3e-4: 0.712 vs 0.578 open-loop error after 600 steps (docs/learning.md)
     c.optim.vision_lr = 1e-3
