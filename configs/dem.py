@@ -99,7 +99,7 @@ def _pretrained_vision(c):
 
 
 def _tiny(c):
-    """The README's CPU job: demos of 2 tasks at 64^2 (~2 min), 5000 steps (~18 min on 2 cores; docs/learning.md)."""
+    """The README's CPU job: demos of 2 tasks at 64^2 (~2 min), 5000 steps (~10 min on 2 cores; docs/learning.md R12)."""
     c.total_steps = 5000               # 3000: navigation 27/64 over four runs; 5000: 27/48, the faucet 29/48 (R9)
     c.batch_size = 16
     c.data.dataset_dir = "data/kitchen_tiny"
