@@ -92,10 +92,9 @@ class DEMModel:
 
         ``compute_dtype``: one compute dtype for vision and head (inference); None = the training dtypes
         ``model.vision_dtype`` / ``model.head_dtype``. ``vision_impl``: ConvNeXt implementation switches
-        (``depthwise``, ``downsample``, ``folded``: same params, see :func:`dem_jax.vision.build_vision`; None:
-        ``model.vision_depthwise``).
-        ``language``: an already built encoder to share (else built from ``model.language*``); ``task_names``:
-        the instruction list of a ``one_hot`` encoder.
+        (``depthwise``, ``downsample``, ``folded``: same params, :func:`dem_jax.vision.build_vision`; None:
+        ``model.vision_depthwise``). ``language``: an already built encoder to share (else built from
+        ``model.language*``); ``task_names``: the instruction list of a ``one_hot`` encoder.
         """
         cfg = config_lib.complete(config)
         m, d = cfg["model"], cfg["data"]
