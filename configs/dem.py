@@ -49,7 +49,7 @@ def _mid(c):
     c.data.tasks = MID_TASKS
     c.data.image_size = 128
     c.data.num_workers = 8
-    c.data.keep_decoded_gb = 48.0     # decoded frames kept across epochs [GB] (the GPU host has 128 GB; run P: no stall)
+    c.data.keep_decoded_gb = 48.0     # decoded frames kept across epochs [GB] (the GPU host: 128 GB; run P: no stall)
     c.data.generate_if_missing = True
     c.data.collect.episodes_per_task = 50
     c.data.collect.num_worlds = 64
@@ -99,7 +99,7 @@ def _pretrained_vision(c):
 
 
 def _tiny(c):
-    """The README's CPU job: demos of 2 tasks at 64^2 (~2 min), 5000 steps (~10 min on 2 cores; docs/learning.md R12)."""
+    """The README's CPU job: demos of 2 tasks at 64^2 (~2 min), 5000 steps (~10 min on 2 cores; learning.md R12)."""
     c.total_steps = 5000               # 3000: navigation 27/64 over four runs; 5000: 27/48, the faucet 29/48 (R9)
     c.batch_size = 16
     c.data.dataset_dir = "data/kitchen_tiny"

@@ -64,7 +64,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.freeze_vision = False   # True: no gradient, no optimizer state for the vision tower
     c.model.vision_dtype = "bfloat16"  # vision compute dtype in training ("bfloat16" | "float32"); params fp32
     c.model.vision_depthwise = "conv"  # ConvNeXt 7x7 depthwise convs in training: "conv" (grouped lax.conv) |
-    #                                   "taps" (49 shifted multiply-adds) | "pallas" | "mixed"; same params
+    #                                   "taps" (49 shifted multiply-adds) | "mixed"; same params ("pallas": no grads)
     c.model.vision_pos_embed = False  # learned 2D position + camera embeddings on the vision tokens (the
     #                                   reference: none, the tokens carry no position)
     c.model.language = "neobert"    # "neobert" | "minilm" | "bert" | "one_hot" | "none" | "cached" (no encoder:
