@@ -25,8 +25,6 @@ import numpy as np
 import dem_jax  # noqa: F401  (XLA flags before jax starts)
 from dem_jax.evaluation.trace import phase_summary, plot_traces, rollout_args, save_trace, trace_parser
 
-ON = 0.40      # success threshold of the lever angle (rad)
-
 
 def parse_args(argv=None):
     return trace_parser(__doc__.split("\n\n")[0], 600, "the xy distance to the lever's contact point").parse_args(argv)

@@ -11,8 +11,7 @@ import pytest
 
 from dem_jax.evaluation.trace import rollout
 from envs.tasks.navigate_kitchen import NAMES
-
-ON_ = 0.40   # TurnOnSinkFaucet.success: lever angle in (0.40, pi)
+from envs.tasks.turn_on_sink_faucet import ON_ANGLE
 
 
 def test_rollout_needs_one_source():
@@ -60,7 +59,7 @@ def test_faucet_trace_expert(tmp_path, monkeypatch):
         i, n = r["episode"], r["steps"]
         assert r["steps_on_lever"] > 0 and r["closest_xy_mm"] < 30 < r["start_xy_mm"]
         assert r["base_moved_m"] < 0.01 and r["base_mode_frac"] == 0.0   # the expert's arm alone turns it
-        assert ON_ < r["max_angle"] < np.pi and angle[i, n - 1] > ON_   # the step that succeeded
+        assert ON_ANGLE < r["max_angle"] < np.pi and angle[i, n - 1] > ON_ANGLE   # the step that succeeded
         xy = np.linalg.norm(err[i, :n, :2], axis=1)
         assert xy.min() == pytest.approx(r["closest_xy_mm"], abs=0.2)
 

@@ -19,6 +19,7 @@ RADIUS = 0.12        # contact radius on the lever (m)
 SIDE = 0.028         # lever half width + finger half width (m)
 GAIN = (0.30, 0.45)  # expert ee gain range (higher gains ring: each delta lands on servo targets that lag)
 NOISE = 0.02         # expert action noise scale
+ON_ANGLE = 0.40      # success: the lever past this angle (rad), below pi (RoboCasa)
 LATERAL = 0.03       # descend onto the lever once within this of the contact point (xy, m); the arm
                      # ends ~2.5 cm short of it when the robot stands furthest back
 
@@ -46,7 +47,7 @@ class TurnOnSinkFaucet(base.Task):
 
     def success(self, ctx, d, info):
         a = lever_angle(ctx, d)
-        return (a > 0.40) & (a < jp.pi)
+        return (a > ON_ANGLE) & (a < jp.pi)
 
     def expert(self, ctx, d, info, rng):
         gain, final = info["goal"][0], info["goal"][1]
