@@ -60,9 +60,10 @@ def _mid(c):
     c.data.augment_shift = 8          # +-8 px at 128^2 (the tiny run's +-4 px at 64^2)
     c.batch_size = 128                # NVIDIA H200 run Q (train.py, synthetic batches): 25.2 steps/s against 17.5 at
     #                                   batch 64, so twice the samples per step cost no time (docs/learning.md R12)
-    c.total_steps = 8_000             # 3.2x run P's 5000 x 64 samples in about its 5.4 min of steps (run Q's rate);
-    #                                   not yet measured in closed loop
-    c.max_minutes = 11.0
+    c.total_steps = 8_000             # 3.2x run P's 5000 x 64 samples in about its 5.4 min of steps at run Q's rate
+    #                                   (H200, synthetic batches); an H100 on demonstrations (run R) ran ~15 steps/s:
+    #                                   ~9 min. Not yet measured in closed loop (learning.md R13)
+    c.max_minutes = 11.0              # the cap counts from the start (compile and first shard: ~2.5 min on a GPU)
     c.optim.head_lr = 5e-4            # a 384-d, 8-block head: half the tiny head's rate, with a warmup (not yet
     #                                   measured: run M's GPU lease was lost, docs/learning.md)
     c.optim.vision_lr = 3e-4

@@ -1,4 +1,5 @@
-"""checkpoint.keep_best: the best checkpoint by mean training loss survives a resume (a reopened Checkpointer)."""
+"""checkpoint.keep_best: the best checkpoint by mean training loss survives a resume (a reopened Checkpointer);
+reading a checkpoint back logs no warning."""
 import jax
 import numpy as np
 
@@ -45,3 +46,15 @@ def test_a_kept_best_checkpoint_reads_back_for_inference(tmp_path):
     params, stats, _ = checkpointing.restore_params(tmp_path, step=1)
     np.testing.assert_array_equal(params["w"], np.full(2, 1, np.float32))
     assert stats["state"]["mean"] == [0.0]
+
+
+def test_reading_a_checkpoint_logs_nothing(tmp_path, caplog):
+    """Policy.from_checkpoint / evaluate.py read through restore_params: orbax's three read-only warnings (options
+    reset, 'Given directory is read only') are not printed on every read."""
+    ckpt = checkpointing.Checkpointer(tmp_path, every=1, keep=1, keep_best=0, async_save=False)
+    _save(ckpt, 1, 0.3)
+    ckpt.close()
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        checkpointing.restore_params(tmp_path)
+    assert [r.getMessage() for r in caplog.records if r.levelname == "WARNING"] == []

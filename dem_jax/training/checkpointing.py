@@ -15,6 +15,7 @@ ranking survives a resume).
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 from typing import Any
@@ -293,7 +294,14 @@ def restore_params(path: str | Path, step: int | None = None, target=None) -> tu
     saved = _saved_steps(path)
     if step is not None and step not in saved:
         raise CheckpointError(f"no checkpoint of step {step} in {path}; saved steps: {saved}")
-    mngr = ocp.CheckpointManager(path, item_names=ITEMS, options=ocp.CheckpointManagerOptions(read_only=True))
+    absl_log = logging.getLogger("absl")  # orbax warns "Given directory is read only" on every read-only open
+    level = absl_log.level
+    absl_log.setLevel(logging.ERROR)
+    try:
+        mngr = ocp.CheckpointManager(path, item_names=ITEMS, options=ocp.CheckpointManagerOptions(
+            read_only=True, save_interval_steps=0, create=False))
+    finally:
+        absl_log.setLevel(level)
     try:
         for s in ([step] if step is not None else sorted(saved, reverse=True)):
             try:
